@@ -1,0 +1,208 @@
+"""The archive: one Zarr v3 store that plain ``xarray.open_zarr`` opens (REFERENCE section 5).
+
+This module owns the archive's layout: how variables are declared (a
+``compute=False`` template written by xarray, so that any xarray reads them
+without this package), the codecs, the root attributes that record
+provenance and which stages finished, and the catalog of named archives.
+"""
+
+from __future__ import annotations
+
+import datetime
+import fcntl
+import json
+import os
+import warnings
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+import yaml
+import zarr
+from zarr.codecs import BloscCodec
+
+from .blockstore import reset_progress
+from .errors import ArchiveError
+
+ARCHIVE_FORMAT = "paintscan-archive/1"
+STATUS_COMPLETE = "complete"
+STATUS_INCOMPLETE = "incomplete"
+LOCK_FILE = "paintscan.lock"
+CATALOG_ENV = "PAINTSCAN_CATALOG"
+
+
+def compressors():
+    """The codec of every array: blosc-zstd level 1 with bit shuffle (see docs/performance.md)."""
+    return [BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle")]
+
+
+@contextmanager
+def _quiet():
+    """Silence zarr's note that consolidated metadata is not yet in the v3 spec."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*[Cc]onsolidated metadata.*")
+        yield
+
+
+def declare(archive, template: xr.Dataset, chunks: dict[str, tuple]) -> None:
+    """Add the variables of ``template`` to the archive without computing them.
+
+    ``template`` holds dask-backed data variables (never computed) and numpy
+    coordinates (written now). ``chunks`` gives each variable's Zarr chunk
+    shape. Variables already declared with the same shape keep their data and
+    progress (a resumed run); others are declared afresh.
+    """
+    archive = Path(archive)
+    exists = (archive / "zarr.json").is_file()
+    if exists:
+        group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
+        existing = {name: group[name].shape for name in group.array_keys()}
+        keep = [n for n, v in template.data_vars.items() if existing.get(n) == v.shape]
+        template = template.drop_vars(keep + [c for c in template.coords if c in existing])
+        if not template.data_vars:
+            return
+        for name in template.data_vars:
+            reset_progress(archive, name)
+    encoding = {name: {"chunks": chunks[name], "compressors": compressors()} for name in template.data_vars}
+    if exists:
+        template = template.assign_attrs(read_attrs(archive))  # to_zarr(mode="a") replaces root attrs
+    with _quiet():
+        template.to_zarr(archive, mode="a" if exists else "w-", compute=False, zarr_format=3,
+                         encoding=encoding, consolidated=True)
+
+
+def write_variables(archive, dataset: xr.Dataset) -> None:
+    """Write small, in-memory variables (metadata tables) into the archive at once."""
+    dataset = dataset.assign_attrs(read_attrs(archive))  # to_zarr(mode="a") replaces root attrs
+    with _quiet():
+        dataset.to_zarr(archive, mode="a", zarr_format=3, consolidated=True)
+
+
+def read_attrs(archive) -> dict:
+    return dict(zarr.open_group(str(archive), mode="r", use_consolidated=False).attrs)
+
+
+def update_attrs(archive, **attrs) -> None:
+    """Set root attributes (JSON-serialisable) and refresh the consolidated metadata."""
+    group = zarr.open_group(str(archive), mode="r+", use_consolidated=False)
+    group.attrs.update(json.loads(json.dumps(attrs, default=_jsonable)))
+    with _quiet():
+        zarr.consolidate_metadata(str(archive))
+
+
+def _jsonable(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (np.ndarray, tuple)):
+        return list(value)
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot store {type(value).__name__} in archive attributes")
+
+
+def now_iso() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def is_archive(path) -> bool:
+    path = Path(path)
+    if not (path / "zarr.json").is_file():
+        return False
+    return read_attrs(path).get("paintscan_format") == ARCHIVE_FORMAT
+
+
+@contextmanager
+def locked(archive):
+    """Hold the archive's lock for the duration of a run; refuse a second run at once.
+
+    The lock is an ``flock`` on a file inside the archive, so the kernel drops
+    it when the holder dies, even by kill -9.
+    """
+    archive = Path(archive)
+    archive.mkdir(parents=True, exist_ok=True)
+    handle = open(archive / LOCK_FILE, "a+")
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            raise ArchiveError(f"{archive}: another paintscan run ({holder}) is writing this archive; "
+                               "wait for it to finish") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"pid {os.getpid()} on {os.uname().nodename}")
+        handle.flush()
+        yield archive
+    finally:
+        handle.close()
+
+
+def find_catalog(catalog=None) -> Path | None:
+    """The catalog file: ``catalog``, else ``$PAINTSCAN_CATALOG``, else ``./catalog.yaml``."""
+    for candidate in (catalog, os.environ.get(CATALOG_ENV), "catalog.yaml"):
+        if candidate and Path(candidate).is_file():
+            return Path(candidate)
+    return None
+
+
+def catalog_entry(name: str, catalog=None) -> dict:
+    """A catalog entry with its paths resolved against the catalog's folder."""
+    path = find_catalog(catalog)
+    if path is None:
+        raise ArchiveError(f"{name}: no such archive, and no catalog.yaml here or in ${CATALOG_ENV}")
+    try:
+        entries = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ArchiveError(f"{path}: malformed YAML ({exc})") from None
+    if name not in entries:
+        raise ArchiveError(f"{path}: no entry named {name!r}; entries: {', '.join(sorted(entries))}")
+    entry = dict(entries[name])
+    for key in ("scanset", "archive"):
+        if key in entry:
+            entry[key] = (path.parent / entry[key]).resolve()
+    return entry
+
+
+def resolve(name_or_path, catalog=None) -> Path:
+    path = Path(name_or_path)
+    if path.exists() or os.sep in str(name_or_path) or str(name_or_path).endswith(".zarr"):
+        return path
+    entry = catalog_entry(str(name_or_path), catalog)
+    if "archive" not in entry:
+        raise ArchiveError(f"{name_or_path}: the catalog entry names no archive")
+    return entry["archive"]
+
+
+def open_archive(name_or_path, *, catalog=None, allow_incomplete: bool = False, **kwargs) -> xr.Dataset:
+    """Open an archive as a lazy ``xarray.Dataset``.
+
+    Parameters
+    ----------
+    name_or_path : str or path
+        A path to the Zarr store, or the name of an entry of ``catalog.yaml``.
+    allow_incomplete : bool
+        Open an archive whose run has not finished (its unfinished variables
+        read as fill values); refused by default.
+    **kwargs
+        Passed to ``xarray.open_zarr``.
+
+    Examples
+    --------
+    >>> ds = open_archive("demo")                                # doctest: +SKIP
+    >>> ds.raw.sel(direction=45, lamp="blue", channel="G")       # doctest: +SKIP
+    """
+    path = resolve(name_or_path, catalog)
+    if not (path / "zarr.json").is_file():
+        raise ArchiveError(f"{path}: no such archive")
+    attrs = read_attrs(path)
+    if attrs.get("paintscan_format") != ARCHIVE_FORMAT:
+        raise ArchiveError(f"{path}: not a paintscan archive")
+    if attrs.get("paintscan_status") != STATUS_COMPLETE and not allow_incomplete:
+        unfinished = [s for s, rec in attrs.get("paintscan_stages", {}).items() if rec.get("status") != "complete"]
+        detail = f" (unfinished: {', '.join(unfinished)})" if unfinished else ""
+        raise ArchiveError(f"{path}: the run that writes this archive has not finished{detail}; "
+                           "rerun `paintscan run` to complete it")
+    with _quiet():
+        return xr.open_zarr(path, **kwargs)

@@ -1,0 +1,83 @@
+"""Scan sets written by plain tifffile, as another tool would write them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import tifffile
+import yaml
+
+from paintscan_dask.conventions import WAVELENGTHS, band_names
+from paintscan_dask.instrument import responses_from_parts
+from paintscan_dask.spectra import camera_sensitivities, illuminant_spd
+
+DIRECTIONS = [0, 90, 180, 270]
+LAMPS = ("white", "blue")
+
+TIFF_LAYOUTS = {
+    "strips": {},
+    "one-row-strips": {"rowsperstrip": 1},
+    "tiled": {"tile": (64, 64)},
+    "deflate": {"compression": "zlib"},
+    "lzw": {"compression": "lzw"},
+    "bigtiff": {"bigtiff": True, "tile": (32, 32), "compression": "zlib"},
+    "planar": {"planarconfig": "separate"},
+}
+
+
+def write_rgb(path, pixels, **layout):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if layout.get("planarconfig") == "separate":
+        pixels = np.moveaxis(pixels, -1, 0)
+    tifffile.imwrite(path, pixels, photometric="rgb", **layout)
+
+
+def write_csv(path, header, rows):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = [",".join(header)] + [",".join(f"{v:.6g}" for v in row) for row in rows]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def make_scanset(root, *, shape=(150, 170), layout="strips", seed=0, white_per_direction=False):
+    """A small but complete scan set of random 16-bit scans; returns (root, {(d, lamp): pixels})."""
+    rng = np.random.default_rng(seed)
+    layout_kw = TIFF_LAYOUTS[layout]
+    pixels = {}
+    for d in DIRECTIONS:
+        for lamp in LAMPS:
+            pixels[(d, lamp)] = rng.integers(0, 65536, (*shape, 3), dtype=np.uint16)
+            write_rgb(root / "scans" / f"d{d:03d}_{lamp}.tif", pixels[(d, lamp)], **layout_kw)
+    for d in DIRECTIONS if white_per_direction else [None]:
+        for lamp in LAMPS:
+            name = f"{lamp}_{d:03d}.tif" if d is not None else f"{lamp}.tif"
+            write_rgb(root / "white" / name, rng.integers(40000, 50000, (*shape, 3), dtype=np.uint16), **layout_kw)
+    responses = responses_from_parts([illuminant_spd("FL2"), illuminant_spd("FL7")], camera_sensitivities())
+    write_csv(root / "calibration" / "responses.csv", ["wavelength_nm", *band_names(LAMPS)],
+              np.column_stack([WAVELENGTHS, responses.T]))
+    pitch = 25.4 / 600
+    write_csv(root / "measurements" / "laser.csv", ["x_mm", "y_mm", "height_um"],
+              [[1.0, 1.0, 12.5], [2.0, 3.0, -4.0], [4.5, 2.5, 30.0]])
+    wl = np.arange(380, 781, 10)
+    write_csv(root / "measurements" / "spectro.csv", ["x_mm", "y_mm", *[f"{w:g}" for w in wl]],
+              [[1.5, 2.0, *np.linspace(0.1, 0.6, wl.size)], [3.0, 1.0, *np.full(wl.size, 0.4)]])
+    config = {
+        "painting": "test-painting",
+        "pixel_pitch_mm": pitch,
+        "directions_deg": DIRECTIONS,
+        "reference_direction": 0,
+        "lamps": {"white": {"azimuth_deg": 0, "incidence_deg": 45}, "blue": {"azimuth_deg": 180}},
+        "scans": "scans/d{direction:03d}_{lamp}.tif",
+        "white": "white/{lamp}_{direction:03d}.tif" if white_per_direction else "white/{lamp}.tif",
+        "white_reflectance": 0.9,
+        "responses": "calibration/responses.csv",
+        "laser_heights": "measurements/laser.csv",
+        "spectro_points": "measurements/spectro.csv",
+    }
+    (root / "scanset.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    return root, pixels
+
+
+@pytest.fixture
+def scanset_dir(tmp_path):
+    root, _ = make_scanset(tmp_path / "scanset")
+    return root
