@@ -72,8 +72,8 @@ def coordinates(scanset: ScanSet) -> dict:
         "channel": ("channel", _strings(CHANNELS), {"long_name": "sensor channel"}),
         "band": ("band", _strings(scanset.bands), {"long_name": "scanner band, lamp-major"}),
         "wavelength": ("wavelength", WAVELENGTHS, {"units": "nm", "long_name": "wavelength"}),
-        "row": ("row", np.arange(rows), {"long_name": "scan pixel row (scanner frame)"}),
-        "col": ("col", np.arange(cols), {"long_name": "scan pixel column (scanner frame)"}),
+        "row": ("row", np.arange(rows), {"units": "1", "long_name": "scan pixel row (scanner frame)"}),
+        "col": ("col", np.arange(cols), {"units": "1", "long_name": "scan pixel column (scanner frame)"}),
         "y": ("y", pixel_centres_mm(rows, pitch), {"units": "mm", "long_name": "y, painting frame (down)"}),
         "x": ("x", pixel_centres_mm(cols, pitch), {"units": "mm", "long_name": "x, painting frame (right)"}),
     }

@@ -74,13 +74,13 @@ def _describe(path: Path, tif: tifffile.TiffFile) -> ScanInfo:
     ends = [o + n for o, n in zip(page.dataoffsets, page.databytecounts)]
     if not ends or max(ends) > size or min(page.databytecounts) == 0:
         raise ScanSetError(path, f"truncated: pixel data ends at byte {max(ends, default=0)}, file has {size}")
-    contiguous = page.is_contiguous if page.compression == 1 else None
+    contiguous = page.compression == 1 and bool(page.is_contiguous)
     return ScanInfo(
         path=path,
         rows=int(page.imagelength),
         cols=int(page.imagewidth),
         planar=planar,
-        contiguous_offset=int(contiguous[0]) if contiguous else None,
+        contiguous_offset=int(page.dataoffsets[0]) if contiguous else None,
         byteorder=tif.byteorder,
         dpi=_dpi(page),
     )

@@ -56,7 +56,7 @@ def make_scanset(root, *, shape=(150, 170), layout="strips", seed=0, white_per_d
               np.column_stack([WAVELENGTHS, responses.T]))
     pitch = 25.4 / 600
     write_csv(root / "measurements" / "laser.csv", ["x_mm", "y_mm", "height_um"],
-              [[1.0, 1.0, 12.5], [2.0, 3.0, -4.0], [4.5, 2.5, 30.0]])
+              [[1.0, 1.0, 12.5], [2.0, 3.0, -4.0], [3.5, 2.5, 30.0]])
     wl = np.arange(380, 781, 10)
     write_csv(root / "measurements" / "spectro.csv", ["x_mm", "y_mm", *[f"{w:g}" for w in wl]],
               [[1.5, 2.0, *np.linspace(0.1, 0.6, wl.size)], [3.0, 1.0, *np.full(wl.size, 0.4)]])

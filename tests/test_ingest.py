@@ -1,0 +1,158 @@
+"""Ingest: TIFF pixels into the archive, bit for bit, resumably, readable by plain xarray."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from paintscan_dask import archive as archive_io
+from paintscan_dask import open_archive
+from paintscan_dask.errors import ArchiveError
+from paintscan_dask.pipeline import run
+
+from conftest import DIRECTIONS, LAMPS, TIFF_LAYOUTS, make_scanset
+
+
+def _assert_raw_equals(ds, pixels):
+    for (d, lamp), expected in pixels.items():
+        got = ds.raw.sel(direction=d, lamp=lamp).transpose("row", "col", "channel").values
+        assert got.dtype == np.uint16
+        np.testing.assert_array_equal(got, expected)
+
+
+@pytest.mark.parametrize("layout", list(TIFF_LAYOUTS))
+def test_raw_equals_tiff_pixels(tmp_path, layout):
+    root, pixels = make_scanset(tmp_path / "scanset", layout=layout, seed=3)
+    archive = run(root, tmp_path / "a.zarr", stages=["ingest"])
+    _assert_raw_equals(xr.open_zarr(archive), pixels)
+
+
+def test_small_chunks_cover_ragged_edges(tmp_path):
+    root, pixels = make_scanset(tmp_path / "scanset", shape=(130, 97), layout="tiled", seed=4)
+    archive = run(root, tmp_path / "a.zarr", stages=["ingest"], params={"ingest": {"chunk": 48}})
+    ds = xr.open_zarr(archive)
+    assert ds.raw.encoding["chunks"] == (1, 1, 3, 48, 48)
+    _assert_raw_equals(ds, pixels)
+
+
+PLAIN_READER = textwrap.dedent("""
+    import json, sys
+    import xarray as xr
+    ds = xr.open_zarr(sys.argv[1])
+    out = {
+        "project_imported": any(m.startswith("paintscan") for m in sys.modules),
+        "dims": {k: list(v.dims) for k, v in ds.variables.items()},
+        "dtypes": {k: str(v.dtype) for k, v in ds.variables.items()},
+        "attrs": {k: dict(v.attrs) for k, v in ds.variables.items()},
+        "root": {k: v for k, v in ds.attrs.items() if isinstance(v, str)},
+        "lamps": [str(v) for v in ds.lamp.values],
+        "channels": [str(v) for v in ds.channel.values],
+        "directions": ds.direction.values.tolist(),
+        "x1": float(ds.x[1]),
+        "pixel": int(ds.raw.sel(direction=90, lamp="blue", channel="G", row=7, col=11)),
+    }
+    print(json.dumps(out))
+""")
+
+
+def test_plain_xarray_sees_the_contract(tmp_path):
+    root, pixels = make_scanset(tmp_path / "scanset", seed=5)
+    archive = run(root, tmp_path / "a.zarr")
+    result = subprocess.run([sys.executable, "-c", PLAIN_READER, str(archive)], capture_output=True, text=True,
+                            check=True, cwd=tmp_path)
+    seen = json.loads(result.stdout)
+    assert not seen["project_imported"]
+    assert seen["dims"]["raw"] == ["direction", "lamp", "channel", "row", "col"]
+    assert seen["dtypes"]["raw"] == "uint16"
+    assert seen["dims"]["white_raw"] == ["lamp", "channel", "row", "col"]
+    assert seen["lamps"] == list(LAMPS) and seen["channels"] == ["R", "G", "B"]
+    assert seen["directions"] == DIRECTIONS
+    assert seen["x1"] == pytest.approx(25.4 / 600)
+    assert seen["pixel"] == pixels[(90, "blue")][7, 11, 1]
+    for name, attrs in seen["attrs"].items():
+        assert attrs.get("long_name"), f"{name} has no long_name"
+        if seen["dtypes"][name] not in ("StringDType()", "object"):
+            assert "units" in attrs, f"{name} has no units"
+    assert seen["attrs"]["x"]["units"] == "mm" and seen["attrs"]["raw"]["units"] == "DN"
+    assert seen["root"]["paintscan_status"] == "complete"
+    assert "painting: test-painting" in seen["root"]["scanset_yaml"]
+
+
+def test_white_per_direction(tmp_path):
+    root, _ = make_scanset(tmp_path / "scanset", white_per_direction=True)
+    ds = xr.open_zarr(run(root, tmp_path / "a.zarr"))
+    assert ds.white_raw.dims == ("direction", "lamp", "channel", "row", "col")
+
+
+def _markers(archive):
+    folder = archive / "paintscan_progress" / "raw" / "c"
+    return [p for p in folder.rglob("*") if p.is_file()] if folder.exists() else []
+
+
+def test_kill_minus_nine_then_rerun_gives_the_same_archive(tmp_path):
+    root, pixels = make_scanset(tmp_path / "scanset", shape=(2048, 2048), seed=6)
+    archive = tmp_path / "a.zarr"
+    command = [sys.executable, "-m", "paintscan_dask.cli", "-q", "run", str(root), "-o", str(archive)]
+    env = {**os.environ, "DASK_NUM_WORKERS": "1"}
+    victim = subprocess.Popen(command, env=env)
+    deadline = time.monotonic() + 60
+    while not _markers(archive) and victim.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    victim.send_signal(signal.SIGKILL)
+    victim.wait()
+    total = len(DIRECTIONS) * len(LAMPS) * 2
+    assert 0 < len(_markers(archive)) < total, "the kill should land mid-ingest"
+    assert archive_io.read_attrs(archive)["paintscan_status"] == "incomplete"
+    with pytest.raises(ArchiveError, match="has not finished"):
+        open_archive(archive)
+
+    subprocess.run(command, check=True)
+    ds = open_archive(archive)
+    assert ds.attrs["paintscan_status"] == "complete"
+    _assert_raw_equals(ds, pixels)
+
+
+def test_second_run_on_a_locked_archive_is_refused(tmp_path):
+    root, _ = make_scanset(tmp_path / "scanset")
+    archive = tmp_path / "a.zarr"
+    with archive_io.locked(archive):
+        with pytest.raises(ArchiveError, match="another paintscan run"):
+            run(root, archive)
+    run(root, archive)  # the lock is gone with its holder
+
+
+def test_archive_of_another_scanset_is_refused(tmp_path):
+    first, _ = make_scanset(tmp_path / "one", seed=1)
+    second, _ = make_scanset(tmp_path / "two", seed=2, shape=(120, 120))
+    archive = run(first, tmp_path / "a.zarr")
+    with pytest.raises(ArchiveError, match="another scan set"):
+        run(second, archive)
+
+
+def test_rerun_of_a_finished_archive_skips_everything(tmp_path, caplog):
+    root, _ = make_scanset(tmp_path / "scanset")
+    archive = run(root, tmp_path / "a.zarr")
+    stamp = archive_io.read_attrs(archive)["paintscan_stages"]["ingest"]["finished"]
+    with caplog.at_level("INFO", logger="paintscan"):
+        run(root, archive)
+    assert "ingest: finished earlier, skipped" in caplog.text
+    assert archive_io.read_attrs(archive)["paintscan_stages"]["ingest"]["finished"] == stamp
+
+
+def test_open_archive_by_catalog_name(tmp_path, monkeypatch):
+    root, pixels = make_scanset(tmp_path / "scanset")
+    run(root, tmp_path / "store" / "a.zarr")
+    (tmp_path / "catalog.yaml").write_text("mine:\n  scanset: scanset\n  archive: store/a.zarr\n")
+    monkeypatch.chdir(tmp_path)
+    _assert_raw_equals(open_archive("mine"), pixels)
+    with pytest.raises(ArchiveError, match="no entry named 'other'"):
+        open_archive("other")
