@@ -36,14 +36,17 @@ def _simulate(args) -> None:
 
 
 def _run(args, stages=None) -> None:
-    from .pipeline import run
+    from .pipeline import load_workflow, run, scheduler
 
-    archive = run(args.scanset, args.output, stages=stages, progress=_progress_factory())
+    workflow = load_workflow(args.workflow, args.set)
+    with scheduler(args.cluster, args.scheduler) as client:
+        archive = run(args.scanset, args.output, workflow=workflow, stages=stages,
+                      progress=None if client else _progress_factory())
     log.info("archive written to %s", archive)
 
 
 def _demo(args) -> None:
-    from .pipeline import run
+    from .pipeline import run, scheduler
     from .simulate import simulate_scanset
 
     folder = Path(args.dir)
@@ -51,7 +54,8 @@ def _demo(args) -> None:
     if not (scanset / "scanset.yaml").is_file():
         log.info("simulating a %d x %d px demo painting in %s", args.size, args.size, scanset)
         simulate_scanset(scanset, size=args.size, seed=DEMO_SEED)
-    archive = run(scanset, folder / "archive.zarr", progress=_progress_factory())
+    with scheduler():
+        archive = run(scanset, folder / "archive.zarr", progress=_progress_factory())
     log.info("demo archive written to %s; open it with xarray.open_zarr(%r)", archive, str(archive))
 
 
@@ -79,6 +83,13 @@ def build_parser() -> argparse.ArgumentParser:
         sub = commands.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".")
         sub.add_argument("scanset", help="scan-set folder (holding scanset.yaml)")
         sub.add_argument("-o", "--output", required=True, help="archive to write (a Zarr store; resumed if it exists)")
+        sub.add_argument("--workflow", help="workflow file, or the name of a shipped one (default: archive)")
+        sub.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE",
+                         help="override a workflow parameter (repeatable)")
+        where = sub.add_mutually_exclusive_group()
+        where.add_argument("--cluster", choices=["local"],
+                           help="start a dask.distributed LocalCluster of process workers (prints the dashboard URL)")
+        where.add_argument("--scheduler", metavar="ADDRESS", help="join an existing dask.distributed scheduler")
         sub.set_defaults(func=lambda args, stages=stages: _run(args, stages))
 
     demo = commands.add_parser("demo", help="simulate a small painting and run everything on it",

@@ -1,21 +1,27 @@
-"""Running stages on an archive: order, resumption, locking, timings, scheduling.
+"""Running a workflow on an archive: order, parameters, resumption, locking, timings, scheduling.
 
-Stages are plain functions ``stage(context)`` registered in ``STAGES``. This
-module alone decides which run, records each one's completion and timing in
-the archive's root attributes, and marks the archive complete at the end, so
-that an interrupted run never leaves an archive that looks finished.
+A stage is a plain function ``stage(scanset, archive, *, progress, **params)``
+registered in ``STAGES``; a workflow file (``workflows/*.yaml``) lists the
+stages to run and their parameters. This module alone decides which stages
+run, records each one's completion and timing in the archive's root
+attributes, and marks the archive complete at the end, so that an
+interrupted run never leaves an archive that looks finished.
 """
 
 from __future__ import annotations
 
 import hashlib
+import inspect
 import logging
 import sys
 import time
-from dataclasses import dataclass, field
+from contextlib import contextmanager
+from dataclasses import dataclass
+from importlib.resources import files
 from pathlib import Path
 
 import dask
+import yaml
 
 from . import archive as archive_io
 from .errors import ArchiveError, PaintscanError
@@ -25,20 +31,98 @@ from .scanset import SCANSET_FILE, ScanSet, load_scanset
 log = logging.getLogger("paintscan")
 
 
-@dataclass
-class StageContext:
-    scanset: ScanSet
-    archive: Path
-    params: dict = field(default_factory=dict)
-    progress: object = None  # context-manager factory around each compute, or None
+STAGES = {"ingest": ingest}
+"""Every stage by name; a workflow picks and orders them."""
+
+DEFAULT_WORKFLOW = "archive"
 
 
-def _ingest(ctx: StageContext) -> None:
-    ingest(ctx.scanset, ctx.archive, progress=ctx.progress, **ctx.params)
+@dataclass(frozen=True)
+class Workflow:
+    name: str
+    stages: dict  # stage name -> parameters, in run order
+    description: str = ""
 
 
-STAGES = {"ingest": _ingest}
-"""Every stage, in the order a full run executes them."""
+def stage_parameters(stage: str) -> dict:
+    """The parameters a stage accepts, with their defaults."""
+    signature = inspect.signature(STAGES[stage])
+    return {name: p.default for name, p in signature.parameters.items()
+            if p.kind is p.KEYWORD_ONLY and name != "progress"}
+
+
+def _check_workflow(workflow: Workflow, where) -> Workflow:
+    for stage, params in workflow.stages.items():
+        if stage not in STAGES:
+            raise PaintscanError(f"{where}: unknown stage {stage!r}; stages: {', '.join(STAGES)}")
+        accepted = stage_parameters(stage)
+        unknown = sorted(set(params) - set(accepted))
+        if unknown:
+            raise PaintscanError(f"{where}: stage {stage!r} has no parameter(s) {', '.join(unknown)}; "
+                                 f"it takes: {', '.join(accepted) or 'none'}")
+    return workflow
+
+
+def load_workflow(name_or_path=None, overrides=()) -> Workflow:
+    """A workflow by file path or by the name of a shipped one (``workflows/NAME.yaml``).
+
+    ``overrides`` are ``"stage.param=value"`` strings; values are read as YAML.
+    """
+    name_or_path = name_or_path or DEFAULT_WORKFLOW
+    path = Path(name_or_path)
+    if not path.is_file():
+        shipped = files("paintscan_dask.workflows") / f"{name_or_path}.yaml"
+        if not shipped.is_file():
+            names = sorted(p.name[:-5] for p in files("paintscan_dask.workflows").iterdir() if p.name.endswith(".yaml"))
+            raise PaintscanError(f"{name_or_path}: no such workflow file; shipped workflows: {', '.join(names)}")
+        path = Path(str(shipped))
+    try:
+        spec = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise PaintscanError(f"{path}: malformed YAML ({exc})") from None
+    if not isinstance(spec, dict) or not isinstance(spec.get("stages"), dict):
+        raise PaintscanError(f"{path}: a workflow maps 'stages' to {{stage: {{param: value}}}}")
+    stages = {stage: dict(params or {}) for stage, params in spec["stages"].items()}
+    for override in overrides:
+        key, sep, value = override.partition("=")
+        stage, dot, param = key.partition(".")
+        if not sep or not dot:
+            raise PaintscanError(f"--set {override!r}: write STAGE.PARAM=VALUE")
+        if stage not in stages:
+            raise PaintscanError(f"--set {override!r}: stage {stage!r} is not in workflow {path.stem}")
+        stages[stage][param] = yaml.safe_load(value)
+    workflow = Workflow(name=path.stem, stages=stages, description=str(spec.get("description", "")))
+    return _check_workflow(workflow, path)
+
+
+@contextmanager
+def scheduler(cluster: str | None = None, address: str | None = None):
+    """Where dask computes: threads (default), a new LocalCluster, or an existing cluster.
+
+    Yields the ``distributed.Client`` or None for the threaded scheduler.
+    """
+    if cluster not in (None, "local"):
+        raise PaintscanError(f"--cluster {cluster!r}: the only cluster paintscan starts is 'local'")
+    if cluster is None and address is None:
+        with dask.config.set(scheduler="threads"):
+            yield None
+        return
+    from distributed import Client, LocalCluster
+
+    if address is not None:
+        try:
+            client = Client(address, timeout="10s")
+        except OSError as exc:
+            raise PaintscanError(f"--scheduler {address}: cannot reach the scheduler ({exc})") from None
+        with client:
+            log.info("joined the cluster at %s; dashboard: %s", address, client.dashboard_link)
+            yield client
+        return
+    with LocalCluster(processes=True, threads_per_worker=1, dashboard_address="127.0.0.1:8787") as local, \
+            Client(local) as client:
+        log.info("started a LocalCluster of %d process workers; dashboard: %s",
+                 len(local.workers), client.dashboard_link)
+        yield client
 
 
 def software_versions() -> dict:
@@ -103,43 +187,56 @@ def _record(archive: Path, stage: str, **record) -> None:
     archive_io.update_attrs(archive, paintscan_stages=stages)
 
 
-def run(scanset_path, archive, *, stages=None, params=None, progress=None, scheduler="threads") -> Path:
-    """Run ``stages`` (default: all of ``STAGES``) of a scan set into ``archive``.
+def _check_params_unchanged(stage: str, record: dict, params: dict) -> None:
+    recorded = record.get("params", {})
+    if recorded != params:
+        raise ArchiveError(f"stage {stage} ran earlier with parameters {recorded}, now asked for "
+                           f"{params}; write to a new archive to change them")
+
+
+def run(scanset_path, archive, *, workflow: Workflow | None = None, stages=None, progress=None) -> Path:
+    """Run a workflow (default: ``workflows/archive.yaml``) of a scan set into ``archive``.
 
     Finished stages are skipped, unfinished ones resume from their finished
-    blocks. The archive is marked complete only when every stage of this run
-    and of all earlier stages has finished.
+    blocks. The archive is marked complete only when every stage of the
+    workflow has finished. ``stages`` limits the run to some of the
+    workflow's stages. Computes on the current dask scheduler (see
+    ``scheduler``).
 
     Raises
     ------
     PaintscanError
-        For a bad scan set, an archive of another scan set, a locked archive,
-        or an unknown stage name.
+        For a bad scan set, an archive of another scan set or of other
+        parameters, a locked archive, or an unknown stage name.
     """
-    stages = list(STAGES) if stages is None else list(stages)
-    unknown = [s for s in stages if s not in STAGES]
+    workflow = workflow or load_workflow()
+    selected = list(workflow.stages) if stages is None else list(stages)
+    unknown = [s for s in selected if s not in workflow.stages]
     if unknown:
-        raise PaintscanError(f"unknown stage(s) {', '.join(unknown)}; stages: {', '.join(STAGES)}")
-    params = params or {}
+        raise PaintscanError(f"stage(s) {', '.join(unknown)} not in workflow {workflow.name} "
+                             f"({', '.join(workflow.stages)})")
     scanset = load_scanset(scanset_path)
     archive = Path(archive)
-    with archive_io.locked(archive), dask.config.set(scheduler=scheduler):
+    with archive_io.locked(archive):
         _prepare(scanset, archive)
-        for stage in stages:
+        archive_io.update_attrs(archive, workflow=workflow.name)
+        for stage in selected:
+            params = workflow.stages[stage]
             record = archive_io.read_attrs(archive)["paintscan_stages"].get(stage, {})
+            if record:
+                _check_params_unchanged(stage, record, params)
             if record.get("status") == "complete":
                 log.info("%s: finished earlier, skipped", stage)
                 continue
             log.info("%s: running", stage)
-            _record(archive, stage, status="running", started=archive_io.now_iso())
+            _record(archive, stage, status="running", started=archive_io.now_iso(), params=params)
             start = time.perf_counter()
-            STAGES[stage](StageContext(scanset, archive, params.get(stage, {}), progress))
+            STAGES[stage](scanset, archive, progress=progress, **params)
             seconds = round(time.perf_counter() - start, 3)
-            _record(archive, stage, status="complete", seconds=seconds, finished=archive_io.now_iso(),
-                    params=params.get(stage, {}))
+            _record(archive, stage, status="complete", seconds=seconds, finished=archive_io.now_iso())
             log.info("%s: done in %.1f s", stage, seconds)
         done = archive_io.read_attrs(archive)["paintscan_stages"]
-        if all(done.get(s, {}).get("status") == "complete" for s in STAGES):
+        if all(done.get(s, {}).get("status") == "complete" for s in workflow.stages):
             archive_io.update_attrs(archive, paintscan_status=archive_io.STATUS_COMPLETE,
                                     completed=archive_io.now_iso())
     return archive

@@ -17,7 +17,7 @@ import xarray as xr
 from paintscan_dask import archive as archive_io
 from paintscan_dask import open_archive
 from paintscan_dask.errors import ArchiveError
-from paintscan_dask.pipeline import run
+from paintscan_dask.pipeline import load_workflow, run
 
 from conftest import DIRECTIONS, LAMPS, TIFF_LAYOUTS, make_scanset
 
@@ -38,7 +38,8 @@ def test_raw_equals_tiff_pixels(tmp_path, layout):
 
 def test_small_chunks_cover_ragged_edges(tmp_path):
     root, pixels = make_scanset(tmp_path / "scanset", shape=(130, 97), layout="tiled", seed=4)
-    archive = run(root, tmp_path / "a.zarr", stages=["ingest"], params={"ingest": {"chunk": 48}})
+    workflow = load_workflow(overrides=["ingest.chunk=48"])
+    archive = run(root, tmp_path / "a.zarr", workflow=workflow)
     ds = xr.open_zarr(archive)
     assert ds.raw.encoding["chunks"] == (1, 1, 3, 48, 48)
     _assert_raw_equals(ds, pixels)

@@ -1,0 +1,63 @@
+"""Workflows, parameters and schedulers."""
+
+from __future__ import annotations
+
+import urllib.request
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from paintscan_dask.errors import ArchiveError, PaintscanError
+from paintscan_dask.pipeline import load_workflow, run, scheduler, stage_parameters
+
+from conftest import make_scanset
+
+
+def test_default_workflow_lists_stages_with_valid_parameters():
+    workflow = load_workflow()
+    assert workflow.name == "archive"
+    assert list(workflow.stages)[0] == "ingest"
+    for stage, params in workflow.stages.items():
+        assert set(params) <= set(stage_parameters(stage))
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["ingest.chunkz=3"], "has no parameter(s) chunkz"),
+    (["nosuch.x=1"], "stage 'nosuch' is not in workflow"),
+    (["ingest=3"], "write STAGE.PARAM=VALUE"),
+])
+def test_bad_overrides_are_refused(overrides, message):
+    with pytest.raises(PaintscanError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        load_workflow(overrides=overrides)
+
+
+def test_workflow_file_with_unknown_stage_is_refused(tmp_path):
+    path = tmp_path / "mine.yaml"
+    path.write_text("stages:\n  ingest: {}\n  teleport: {speed: 3}\n")
+    with pytest.raises(PaintscanError, match="unknown stage 'teleport'"):
+        load_workflow(path)
+    with pytest.raises(PaintscanError, match="no such workflow file"):
+        load_workflow("nonexistent")
+
+
+def test_changed_parameters_on_an_existing_archive_are_refused(tmp_path):
+    root, _ = make_scanset(tmp_path / "scanset")
+    archive = run(root, tmp_path / "a.zarr", workflow=load_workflow(overrides=["ingest.chunk=64"]))
+    with pytest.raises(ArchiveError, match="ran earlier with parameters"):
+        run(root, archive, workflow=load_workflow(overrides=["ingest.chunk=32"]))
+
+
+def test_process_workers_give_the_threaded_result_and_serve_the_dashboard(tmp_path):
+    root, _ = make_scanset(tmp_path / "scanset", shape=(300, 260), seed=9)
+    threaded = run(root, tmp_path / "threads.zarr", workflow=load_workflow(overrides=["ingest.chunk=128"]))
+    with scheduler("local") as client:
+        assert client is not None and len(client.scheduler_info()["workers"]) >= 1
+        assert all(w["nthreads"] == 1 for w in client.scheduler_info()["workers"].values())
+        distributed = run(root, tmp_path / "procs.zarr", workflow=load_workflow(overrides=["ingest.chunk=128"]))
+        assert client.dashboard_link.startswith("http://127.0.0.1:")
+        with urllib.request.urlopen(client.dashboard_link.replace("/status", "/health"), timeout=10) as answer:
+            assert answer.status == 200
+    a, b = xr.open_zarr(threaded), xr.open_zarr(distributed)
+    for name in ("raw", "white_raw"):
+        np.testing.assert_array_equal(a[name].values, b[name].values)

@@ -1,0 +1,1 @@
+"""Workflow files shipped with paintscan: `paintscan run --workflow NAME` finds them here."""

@@ -1,0 +1,7 @@
+# The default workflow of `paintscan run`: every stage of the method, at full resolution.
+# Stages run in the order listed; each maps its parameters (keyword arguments of the stage).
+# Override one from the command line with --set STAGE.PARAM=VALUE.
+description: every stage of the method at full resolution
+stages:
+  ingest:
+    chunk: 1024        # rows and columns of a chunk of raw (docs/performance.md)
