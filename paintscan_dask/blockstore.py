@@ -83,7 +83,7 @@ def store_blocks(source: da.Array, archive, name: str, *, progress=None) -> int:
     int
         How many blocks were computed (0 when all were finished already).
     """
-    archive = str(Path(archive))
+    archive = str(Path(archive).resolve())  # workers of a cluster may start elsewhere
     target = zarr.open_array(archive, path=name, mode="r")
     if tuple(source.shape) != tuple(target.shape):
         raise ValueError(f"{name}: source shape {source.shape} differs from the archive's {target.shape}")

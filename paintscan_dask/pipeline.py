@@ -162,7 +162,7 @@ def _prepare(scanset: ScanSet, archive: Path) -> None:
         return
     import zarr
 
-    zarr.open_group(str(archive), mode="w", zarr_format=3)
+    zarr.open_group(str(archive), mode="a", zarr_format=3)  # not "w": it would delete the lock file
     archive_io.update_attrs(
         archive,
         paintscan_format=archive_io.ARCHIVE_FORMAT,

@@ -99,15 +99,36 @@ def _markers(archive):
     return [p for p in folder.rglob("*") if p.is_file()] if folder.exists() else []
 
 
-def test_kill_minus_nine_then_rerun_gives_the_same_archive(tmp_path):
-    root, pixels = make_scanset(tmp_path / "scanset", shape=(2048, 2048), seed=6)
-    archive = tmp_path / "a.zarr"
+@pytest.fixture(scope="module")
+def large_scanset(tmp_path_factory):
+    """Large enough that an ingest takes seconds, so that it can be caught mid-run."""
+    return make_scanset(tmp_path_factory.mktemp("large") / "scanset", shape=(2048, 2048), seed=6)
+
+
+def _start_run(root, archive):
     command = [sys.executable, "-m", "paintscan_dask.cli", "-q", "run", str(root), "-o", str(archive)]
-    env = {**os.environ, "DASK_NUM_WORKERS": "1"}
-    victim = subprocess.Popen(command, env=env)
+    process = subprocess.Popen(command, env={**os.environ, "DASK_NUM_WORKERS": "1"})
     deadline = time.monotonic() + 60
-    while not _markers(archive) and victim.poll() is None and time.monotonic() < deadline:
+    while not _markers(archive) and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.005)
+    return command, process
+
+
+def test_a_run_in_progress_refuses_a_second_one(tmp_path, large_scanset):
+    root, _ = large_scanset
+    archive = tmp_path / "a.zarr"
+    _, first = _start_run(root, archive)
+    assert first.poll() is None, "the first run should still be writing"
+    with pytest.raises(ArchiveError, match="another paintscan run"):
+        run(root, archive)
+    first.kill()
+    first.wait()
+
+
+def test_kill_minus_nine_then_rerun_gives_the_same_archive(tmp_path, large_scanset):
+    root, pixels = large_scanset
+    archive = tmp_path / "a.zarr"
+    command, victim = _start_run(root, archive)
     victim.send_signal(signal.SIGKILL)
     victim.wait()
     total = len(DIRECTIONS) * len(LAMPS) * 2
