@@ -21,12 +21,16 @@ PAINTING_FRACTION = 0.62
 
 LID_REFLECTANCE = 0.25
 WALL_MM = 0.08
-"""Width over which a stroke's edge rises to full thickness (steep: ~60-70 degrees)."""
+"""Width over which a stroke's edge rises to full thickness.
+
+Walls of 60-78 degrees, so that the scanner's 45-degree light casts shadows.
+"""
 
 THICKNESS_CAP_UM = 350.0
 """Stacked strokes saturate softly toward this paint thickness (tanh)."""
 
 WEAVE_DAMPING_UM = 60.0
+"""Paint fills the canvas weave: its relief decays as exp(-thickness / this)."""
 UNDERPAINT_UM = 15.0
 POLYLINE_SEGMENTS = 8
 BINS = 8
@@ -35,7 +39,8 @@ BINS = 8
 def km_mix(r_a, r_b, c):
     """Kubelka-Munk mixture of two opaque paints, concentration ``c`` of ``a``.
 
-    K/S = (1 - R)^2 / (2 R) mixes linearly in concentration; R = 1 + K/S - sqrt((K/S)^2 + 2 K/S).
+    Single-constant KM: K/S = (1 - R)^2 / (2 R) mixes linearly in concentration,
+    and R = 1 + K/S - sqrt((K/S)^2 + 2 K/S).
     """
     def k_over_s(r):
         r = np.clip(r, 0.005, 0.995)
@@ -76,7 +81,7 @@ class Scene:
         Upper bound of the height anywhere (bounds the shadow ray march).
     """
 
-    def __init__(self, rng, *, size, pitch_mm, paints="colorchecker", n_strokes=220):
+    def __init__(self, rng, *, size, pitch_mm, paints="colorchecker", n_strokes=150):
         self.pitch_mm = float(pitch_mm)
         self.side_mm = PAINTING_FRACTION * size * pitch_mm
         centre = (size - 1) / 2.0 * pitch_mm
