@@ -1,0 +1,664 @@
+"""Surface height from normals, out of core, fused with sparse laser heights.
+
+Kernels (NumPy, one tile) and a dask layer:
+
+- ``gradients_from_normals``: ``p = dz/dx = -nx/nz``, ``q = dz/dy = -ny/nz``
+  (REFERENCE section 3); holes (NaN normals) are filled with a zero slope.
+- ``dct_poisson``: least-squares integration with Neumann boundaries.
+- ``laser_cutoff_mm``, ``laser_correction``: the low frequencies of the laser heights.
+- ``height_dask``: seamless tiled integration (two-level: coarse global solve +
+  overlapping fine tiles + raised-cosine blend); ``height_global`` is the same
+  problem solved in memory in one piece (the reference of the exactness check).
+
+Integration (``dct_poisson``)
+-----------------------------
+The height z (um) at the pixel centres minimises
+``sum (z[r, c+1] - z[r, c] - gx)^2 + sum (z[r+1, c] - z[r, c] - gy)^2`` with the
+slopes averaged onto the links between pixels, ``gx = h (p[r, c] + p[r, c+1]) / 2``
+(h the pitch in um). Its normal equations are the 5-point Poisson equation with
+the natural (Neumann) boundary, which the DCT-II diagonalises exactly: no
+periodic wrap (Frankot-Chellappa's FFT assumes a periodic tile) and an exact
+answer, up to a constant, for any integrable field. The mean of z is 0.
+
+Tiling: why the tiles agree
+---------------------------
+A tile solved alone differs from the global solution by a harmonic field
+driven by the non-integrable part of the data on the tile's border: rough
+near the border, smooth (tilt, bowl, ...) inside. Both parts are removed:
+
+1. *Coarse global solve.* The slopes are block-averaged by ``coarse_factor`` f
+   (a power of two; the coarse grid of a gigapixel painting is a few
+   megapixels) and integrated in memory: ``z_c``.
+2. *Fine tiles.* Each chunk is solved on its window (the chunk plus
+   ``overlap`` px each side, ``map_overlap`` with ``boundary="none"``). Its low
+   frequencies are replaced by the coarse ones: the window's own
+   block-averaged slopes are integrated on the coarse grid too (``z_cw``) and
+   the bilinear upsampling of ``z_c - z_cw`` is added. The same coarse
+   operator runs on the same coarse data in both, so its discretisation
+   error cancels and only the window's missing global context is added.
+3. *Blend.* Each pinned tile is kept on its chunk plus ``overlap/2`` px; across
+   every chunk border a raised-cosine ramp ``w(t) = (1 + sin(pi t / overlap)) / 2``
+   (t: signed distance from the border, |t| <= overlap/2) fades one tile into
+   the next: a partition of unity, so no seam, and the rough border zone of
+   each tile (the outer ``overlap/2`` px of its window) is never used.
+
+Laser fusion and the cut-off
+----------------------------
+The laser points measure the true height at a few places (REFERENCE section
+2). With ``laser_fusion="residual"`` (default) the misfits ``h_i - z(x_i)`` of
+the integrated map at the points (``z(x_i)`` from small pinned windows around
+each point) are interpolated by a thin-plate spline, ``"direct"`` (the paper)
+interpolates the heights themselves and takes the misfit to the coarse map.
+The spline is low-passed with a Gaussian (ISO 16610-21 weighting function,
+``sigma = sqrt(ln 2 / 2) / pi * lambda_c = 0.187 lambda_c``: 50 % transmission at
+the cut-off wavelength lambda_c) and added: the result keeps the integrated
+map's high frequencies and takes its low frequencies from the measurements
+(``z + LP(S - z) = HP(z) + LP(S)``). All of it is done on the coarse grid and
+enters the tiles through step 2.
+
+The cut-off: points d apart sample the height at a Nyquist wavelength of 2d;
+longer waves are resolved by the points, shorter ones only by the normals,
+while the normals' integration error grows with wavelength. So the laser
+takes over at the shortest wavelength it resolves,
+``lambda_c = cutoff_factor * d``, ``cutoff_factor = 2`` and d the mean
+nearest-neighbour distance of the points (``laser_cutoff_mm``). For 21
+points on a jittered 5 x 5 grid over 76 % of a 107 mm painting, d ~ 20 mm and
+lambda_c ~ 40 mm. Raise the factor for clustered points (the mean
+nearest-neighbour distance then understates the gaps).
+
+References
+----------
+Simchony, T., Chellappa, R., Shao, M. (1990), "Direct analytical methods for
+solving Poisson equations in computer vision problems", IEEE TPAMI 12(5),
+doi:10.1109/34.55103.
+Queau, Y., Durou, J.-D., Aujol, J.-F. (2018), "Normal integration: a survey",
+J. Math. Imaging Vis. 60, doi:10.1007/s10851-017-0773-x.
+ISO 16610-21:2011, Geometrical product specifications - Filtration - Linear
+profile filters: Gaussian filters.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+from scipy import fft, ndimage
+
+from .conventions import UM_PER_MM
+
+GAUSSIAN_SIGMA_PER_CUTOFF = float(np.sqrt(np.log(2.0) / 2.0) / np.pi)
+"""sigma / lambda_c of the Gaussian low-pass with 50 % transmission at lambda_c (0.1874)."""
+
+LASER_FUSIONS = ("residual", "direct")
+INTEGRATORS = ("dct_poisson",)
+DEFAULT_OVERLAP = 128
+DEFAULT_COARSE_MAX_PX = 2048
+DEFAULT_MAX_SLOPE_DEG = 85.0
+
+
+def _check_choice(name, value, choices):
+    if value not in choices:
+        raise ValueError(f"{name}={value!r}: choose one of {', '.join(map(repr, choices))}")
+
+
+# ---- kernels -------------------------------------------------------------------------------
+
+def gradients_from_normals(normal, *, max_slope_deg: float = DEFAULT_MAX_SLOPE_DEG):
+    """Slopes ``p = dz/dx = -nx/nz`` and ``q = dz/dy = -ny/nz`` (dimensionless) of normals.
+
+    Parameters
+    ----------
+    normal : (3, ...) array_like
+        Unit normals (x, y, z), section 3 axes; NaN (or nz <= 0) marks a hole.
+    max_slope_deg : float
+        Steeper facets are clipped to this slope angle (a near-horizontal
+        normal would give an unbounded slope).
+
+    Returns
+    -------
+    p, q : ndarray (...) float64
+        Holes filled with 0 (a flat patch; the surrounding slopes still fix
+        the height of the hole's rim, and the integrator bridges it smoothly).
+
+    Examples
+    --------
+    >>> n = np.array([-0.6, 0.0, 0.8])[:, None, None]   # leans toward -x: the surface rises toward +x
+    >>> p, q = gradients_from_normals(n)
+    >>> round(float(p[0, 0]), 12), abs(float(q[0, 0]))
+    (0.75, 0.0)
+    """
+    n = np.asarray(normal, dtype=np.float64)
+    if n.shape[0] != 3:
+        raise ValueError(f"normal must be (3, ...), got {n.shape}")
+    nx, ny, nz = n
+    good = np.isfinite(nx) & np.isfinite(ny) & np.isfinite(nz) & (nz > 0)
+    nz_safe = np.where(good, nz, 1.0)
+    limit = np.tan(np.deg2rad(max_slope_deg))
+    p = np.where(good, np.clip(-nx / nz_safe, -limit, limit), 0.0)
+    q = np.where(good, np.clip(-ny / nz_safe, -limit, limit), 0.0)
+    return p, q
+
+
+def dct_poisson(p, q, *, pitch_mm: float) -> np.ndarray:
+    """Least-squares height (um, mean 0) of slopes p = dz/dx, q = dz/dy by a DCT Poisson solve.
+
+    Parameters
+    ----------
+    p, q : (rows, cols) array_like
+        Dimensionless slopes at the pixel centres (x along columns, y along rows).
+    pitch_mm : float
+        Pixel pitch.
+
+    Returns
+    -------
+    ndarray (rows, cols) float64
+        Heights in um; exact (up to a constant) for an integrable field.
+
+    Examples
+    --------
+    >>> p = np.full((4, 5), 0.01); q = np.zeros((4, 5))          # rising 1 % toward +x
+    >>> z = dct_poisson(p, q, pitch_mm=0.1)
+    >>> np.round(z[0], 6).tolist()                               # 1 um per 0.1 mm column
+    [-2.0, -1.0, 0.0, 1.0, 2.0]
+    """
+    p = np.asarray(p, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    if p.ndim != 2 or p.shape != q.shape:
+        raise ValueError(f"p and q must be one 2-D shape, got {p.shape} and {q.shape}")
+    h = float(pitch_mm) * UM_PER_MM
+    rows, cols = p.shape
+    gx = 0.5 * h * (p[:, 1:] + p[:, :-1])  # z[:, c+1] - z[:, c]
+    gy = 0.5 * h * (q[1:, :] + q[:-1, :])
+    div = np.zeros((rows, cols))  # D^T g
+    div[:, :-1] -= gx
+    div[:, 1:] += gx
+    div[:-1, :] -= gy
+    div[1:, :] += gy
+    spectrum = fft.dctn(div, type=2, norm="ortho", workers=1)
+    ky = 4.0 * np.sin(np.pi * np.arange(rows) / (2 * rows)) ** 2
+    kx = 4.0 * np.sin(np.pi * np.arange(cols) / (2 * cols)) ** 2
+    lam = ky[:, None] + kx[None, :]
+    lam[0, 0] = 1.0
+    spectrum /= lam
+    spectrum[0, 0] = 0.0
+    return fft.idctn(spectrum, type=2, norm="ortho", workers=1)
+
+
+def integrate(p, q, *, pitch_mm: float, method: str = "dct_poisson") -> np.ndarray:
+    """Front door of the integrators (``INTEGRATORS``); see ``dct_poisson``."""
+    _check_choice("method", method, INTEGRATORS)
+    return dct_poisson(p, q, pitch_mm=pitch_mm)
+
+
+def block_mean(a, factor: int) -> np.ndarray:
+    """Mean over ``factor x factor`` blocks; a partial last block averages the pixels it has."""
+    a = np.asarray(a, dtype=np.float64)
+    rows, cols = a.shape
+    if rows % factor == 0 and cols % factor == 0:
+        return a.reshape(rows // factor, factor, cols // factor, factor).mean(axis=(1, 3))
+    cr, cc = -(-rows // factor), -(-cols // factor)
+    pad = np.full((cr * factor, cc * factor), np.nan)
+    pad[:rows, :cols] = a
+    return np.nanmean(pad.reshape(cr, factor, cc, factor), axis=(1, 3))
+
+
+def upsample(coarse, factor: int, shape) -> np.ndarray:
+    """Bilinear value of a coarse-cell field at fine pixel centres (edge cells extended)."""
+    rows = (np.arange(shape[0]) - (factor - 1) / 2.0) / factor
+    cols = (np.arange(shape[1]) - (factor - 1) / 2.0) / factor
+    coarse = np.asarray(coarse, dtype=np.float64)
+    # separable linear interpolation: first along rows, then columns
+    def along(values, coords, axis):
+        n = values.shape[axis]
+        c = np.clip(coords, 0, n - 1)
+        i0 = np.clip(np.floor(c).astype(int), 0, max(n - 2, 0))
+        t = c - i0
+        i1 = np.minimum(i0 + 1, n - 1)
+        v0, v1 = np.take(values, i0, axis=axis), np.take(values, i1, axis=axis)
+        shape_t = [1, 1]
+        shape_t[axis] = -1
+        return v0 * (1 - t.reshape(shape_t)) + v1 * t.reshape(shape_t)
+    return along(along(coarse, rows, 0), cols, 1)
+
+
+def pinned_window(p, q, target_coarse, *, pitch_mm: float, coarse_factor: int) -> np.ndarray:
+    """Tile kernel: integrate one window and take its low frequencies from the coarse target.
+
+    Parameters
+    ----------
+    p, q : (rows, cols) array_like
+        Slopes on the window; its top-left pixel sits on a coarse-cell corner.
+    target_coarse : (ceil(rows/f), ceil(cols/f)) array_like
+        The coarse global height (plus laser correction) on the window's cells.
+
+    Returns
+    -------
+    ndarray (rows, cols) float64
+        ``z_w + upsample(target - z_cw)``: see the module notes.
+    """
+    f = int(coarse_factor)
+    z = dct_poisson(p, q, pitch_mm=pitch_mm)
+    z_cw = dct_poisson(block_mean(p, f), block_mean(q, f), pitch_mm=pitch_mm * f)
+    target_coarse = np.asarray(target_coarse, dtype=np.float64)
+    if target_coarse.shape != z_cw.shape:
+        raise ValueError(f"coarse target {target_coarse.shape} does not cover the window's cells {z_cw.shape}")
+    return z + upsample(target_coarse - z_cw, f, z.shape)
+
+
+def laser_cutoff_mm(points_mm, *, cutoff_factor: float = 2.0) -> float:
+    """Cut-off wavelength lambda_c (mm): ``cutoff_factor`` x the mean nearest-neighbour spacing.
+
+    Parameters
+    ----------
+    points_mm : (n, 2) array_like
+        Laser point positions (x_mm, y_mm), n >= 2.
+
+    Examples
+    --------
+    >>> pts = [(x, y) for x in (0, 10, 20) for y in (0, 10, 20)]
+    >>> laser_cutoff_mm(pts)
+    20.0
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points_mm, dtype=np.float64)[:, :2]
+    if len(pts) < 2:
+        raise ValueError("the cut-off needs at least 2 laser points")
+    dist, _ = cKDTree(pts).query(pts, k=2)
+    return float(cutoff_factor * dist[:, 1].mean())
+
+
+def _spline(points_mm, values, smoothing):
+    """Thin-plate spline through (x_mm, y_mm) -> value; a constant for fewer than 3 points."""
+    from scipy.interpolate import RBFInterpolator
+
+    if len(values) < 3:
+        mean = float(np.mean(values))
+        return lambda xy: np.full(len(xy), mean)
+    return RBFInterpolator(points_mm, values, kernel="thin_plate_spline", smoothing=smoothing, degree=1)
+
+
+def laser_correction(misfit_points, shape, *, pitch_mm: float, cutoff_mm: float,
+                     smoothing: float = 0.0) -> np.ndarray:
+    """Low-passed thin-plate spline of misfits (x_mm, y_mm, um) on a grid of pitch ``pitch_mm``.
+
+    Returns the (rows, cols) field ``LP(spline)`` in um, where LP is the
+    Gaussian of ``sigma = 0.187 cutoff_mm`` (``gaussian_lowpass``: a plane passes unchanged).
+    """
+    pts = np.asarray(misfit_points, dtype=np.float64)
+    rows, cols = shape
+    yy, xx = np.meshgrid(np.arange(rows) * pitch_mm, np.arange(cols) * pitch_mm, indexing="ij")
+    spline = _spline(pts[:, :2], pts[:, 2], smoothing)
+    field = spline(np.column_stack([xx.ravel(), yy.ravel()])).reshape(shape)
+    sigma_px = GAUSSIAN_SIGMA_PER_CUTOFF * cutoff_mm / pitch_mm
+    return gaussian_lowpass(field, sigma_px)
+
+
+def gaussian_lowpass(field, sigma_px: float) -> np.ndarray:
+    """Gaussian low-pass that keeps a plane exactly: the LS plane is taken out, the rest filtered
+    (reflecting at the edges) and the plane put back, so edges do not bend a tilt."""
+    field = np.asarray(field, dtype=np.float64)
+    rows, cols = field.shape
+    yy, xx = np.meshgrid(np.linspace(-1, 1, rows), np.linspace(-1, 1, cols), indexing="ij")
+    X = np.column_stack([np.ones(field.size), xx.ravel(), yy.ravel()])
+    coef, *_ = np.linalg.lstsq(X, field.ravel(), rcond=None)
+    plane = (X @ coef).reshape(field.shape)
+    return plane + ndimage.gaussian_filter(field - plane, sigma_px, mode="reflect", truncate=4.0)
+
+
+def _bilinear(z, rc):
+    return ndimage.map_coordinates(z, [rc[:, 0], rc[:, 1]], order=1, mode="nearest")
+
+
+def _laser_points(laser, shape, pitch_mm):
+    laser = np.asarray(laser, dtype=np.float64)
+    if laser.ndim != 2 or laser.shape[1] != 3:
+        raise ValueError(f"laser heights must be (n, 3) rows of x_mm, y_mm, height_um, got {laser.shape}")
+    rc = laser[:, [1, 0]] / pitch_mm  # (row, col) in px
+    inside = np.all(np.isfinite(laser), axis=1) & (rc[:, 0] >= 0) & (rc[:, 0] <= shape[0] - 1) \
+        & (rc[:, 1] >= 0) & (rc[:, 1] <= shape[1] - 1)
+    if not inside.all():
+        warnings.warn(f"{int((~inside).sum())} laser point(s) outside the painting or not finite: ignored",
+                      stacklevel=3)
+    return laser[inside], rc[inside]
+
+
+def coarse_target(z_coarse, laser, *, pitch_mm, coarse_factor, fine_shape, fusion, cutoff_mm,
+                  cutoff_factor, smoothing, fine_heights_at):
+    """The coarse target: ``z_c`` plus the laser correction (module notes); also the cut-off used."""
+    if laser is None or len(laser) == 0:
+        return z_coarse, None
+    pts, rc = _laser_points(laser, fine_shape, pitch_mm)
+    if len(pts) == 0:
+        return z_coarse, None
+    if cutoff_mm is None:
+        cutoff_mm = laser_cutoff_mm(pts[:, :2], cutoff_factor=cutoff_factor) if len(pts) >= 2 else np.inf
+    f = coarse_factor
+    coarse_pitch = pitch_mm * f
+    if fusion == "residual":
+        misfit = pts[:, 2] - fine_heights_at(rc)
+        base = np.zeros_like(z_coarse)
+    else:  # direct: spline of the heights, minus the coarse map (both low-passed)
+        misfit = pts[:, 2]
+        base = z_coarse
+    # coarse cell centres sit at fine (f - 1) / 2 + k f: shift the points into coarse-grid mm
+    origin_mm = (f - 1) / 2.0 * pitch_mm
+    cpts = np.column_stack([pts[:, 0] - origin_mm, pts[:, 1] - origin_mm, misfit])
+    if not np.isfinite(cutoff_mm):
+        correction = np.full(z_coarse.shape, float(np.mean(misfit)))
+    else:
+        correction = laser_correction(cpts, z_coarse.shape, pitch_mm=coarse_pitch, cutoff_mm=cutoff_mm,
+                                      smoothing=smoothing)
+    if fusion == "direct":
+        sigma_px = GAUSSIAN_SIGMA_PER_CUTOFF * cutoff_mm / coarse_pitch if np.isfinite(cutoff_mm) else None
+        low = (gaussian_lowpass(base, sigma_px) if sigma_px else
+               np.full(base.shape, base.mean()))
+        correction = correction - low
+    return z_coarse + correction, cutoff_mm
+
+
+# ---- the whole painting --------------------------------------------------------------------
+
+def default_coarse_factor(shape, *, coarse_max_px: int = DEFAULT_COARSE_MAX_PX) -> int:
+    """The smallest power of two (>= 2) that brings the coarse grid within ``coarse_max_px`` a side."""
+    f = 2
+    while max(shape) / f > coarse_max_px:
+        f *= 2
+    return f
+
+
+def height_global(p, q, *, pitch_mm: float, laser=None, coarse_factor: int | None = None,
+                  laser_fusion: str = "residual", cutoff_mm: float | None = None, cutoff_factor: float = 2.0,
+                  smoothing: float = 0.0):
+    """The reference: one in-memory DCT solve of the whole painting, fused like ``height_dask``.
+
+    Parameters as in ``height_dask`` (p, q as NumPy arrays). The laser
+    correction is built on the same coarse grid as the tiled path.
+
+    Returns
+    -------
+    height : ndarray (rows, cols) float64, um
+    info : dict
+        ``coarse_factor``, ``cutoff_mm``.
+    """
+    _check_choice("laser_fusion", laser_fusion, LASER_FUSIONS)
+    p = np.asarray(p, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    f = coarse_factor or default_coarse_factor(p.shape)
+    z = dct_poisson(p, q, pitch_mm=pitch_mm)
+    z_c = dct_poisson(block_mean(p, f), block_mean(q, f), pitch_mm=pitch_mm * f)
+    target, cut = coarse_target(z_c, laser, pitch_mm=pitch_mm, coarse_factor=f, fine_shape=p.shape,
+                                fusion=laser_fusion, cutoff_mm=cutoff_mm, cutoff_factor=cutoff_factor,
+                                smoothing=smoothing, fine_heights_at=lambda rc: _bilinear(z, rc))
+    if target is not z_c:
+        z = z + upsample(target - z_c, f, z.shape)
+    return z, {"coarse_factor": f, "cutoff_mm": cut}
+
+
+def _ramp(n, b, has_lo, has_hi):
+    """Own weight (n,) over a core of n px: raised cosine over b px at each shared border."""
+    w = np.ones(n)
+    if b:
+        t = np.arange(b) + 0.5
+        up = 0.5 + 0.5 * np.sin(np.pi * t / (2 * b))
+        if has_lo:
+            w[:b] = up
+        if has_hi:
+            w[n - b:] = up[::-1]
+    return w
+
+
+def _stage_pinned(p, q, target, *, pitch_mm, coarse_factor, halo, blend, core_chunks, block_info=None):
+    """map_overlap stage 1: pinned solution of the window, kept on the chunk + ``blend`` px."""
+    info = block_info[0]
+    loc, nblocks = info["chunk-location"], info["num-chunks"]
+    z = pinned_window(p, q, target, pitch_mm=pitch_mm, coarse_factor=coarse_factor)
+    lo = [loc[a] > 0 for a in range(2)]
+    hi = [loc[a] < nblocks[a] - 1 for a in range(2)]
+    core = [core_chunks[a][loc[a]] for a in range(2)]
+    sl = tuple(slice(halo * lo[a] - blend * lo[a], halo * lo[a] + core[a] + blend * hi[a]) for a in range(2))
+    return z[sl]
+
+
+def _stage_blend(x, *, blend, core_chunks, block_info=None):
+    """map_overlap stage 2: raised-cosine blend of a chunk's own and its neighbours' pinned tiles."""
+    info = block_info[0]
+    loc, nblocks = info["chunk-location"], info["num-chunks"]
+    b = blend
+    per_axis = []
+    for a in range(2):
+        n = core_chunks[a][loc[a]]
+        lo, hi = loc[a] > 0, loc[a] < nblocks[a] - 1
+        own = _ramp(n, b, lo, hi)
+        start = 2 * b * lo
+        sources = [(slice(start, start + n), slice(0, n), own)]
+        if lo:
+            sources.append((slice(0, b), slice(0, b), 1.0 - own[:b]))
+        if hi:
+            length = x.shape[a]
+            sources.append((slice(length - b, length), slice(n - b, n), 1.0 - own[n - b:]))
+        per_axis.append((n, sources))
+    out = np.zeros((per_axis[0][0], per_axis[1][0]))
+    for xs_r, core_r, w_r in per_axis[0][1]:
+        for xs_c, core_c, w_c in per_axis[1][1]:
+            out[core_r, core_c] += w_r[:, None] * w_c[None, :] * x[xs_r, xs_c]
+    return out.astype(np.float32)
+
+
+def _slopes_block(normal, *, max_slope_deg):
+    return np.stack(gradients_from_normals(normal, max_slope_deg=max_slope_deg))
+
+
+def _check_layout(chunks, depth, blend, f):
+    for axis, sizes in enumerate(chunks):
+        if len(sizes) == 1:
+            continue
+        if any(s % f for s in sizes[:-1]):
+            raise ValueError(f"chunks {sizes} along axis {axis} must be multiples of coarse_factor={f} "
+                             "(except the last); rechunk")
+        if min(sizes) < max(depth, 2 * blend):
+            raise ValueError(f"chunks {sizes} along axis {axis}: every chunk must be >= overlap={depth}; "
+                             "rechunk (e.g. merge a small last chunk) or lower overlap")
+
+
+def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, overlap: int = DEFAULT_OVERLAP,
+                coarse_factor: int | None = None, coarse_max_px: int = DEFAULT_COARSE_MAX_PX,
+                laser_fusion: str = "residual", cutoff_mm: float | None = None, cutoff_factor: float = 2.0,
+                smoothing: float = 0.0, max_slope_deg: float = DEFAULT_MAX_SLOPE_DEG, return_info: bool = False):
+    """Dask layer: seamless tiled height (um) of a whole painting, fused with laser heights.
+
+    Parameters
+    ----------
+    normal : dask.array.Array (3, y, x), optional
+        Unit normals (``normals.normals_dask``); NaN holes get zero slope.
+    pitch_mm : float
+        Pixel pitch.
+    gradients : (p, q) pair of dask arrays (y, x), optional
+        Slopes dz/dx, dz/dy instead of ``normal``.
+    laser : (n, 3) array_like, optional
+        Laser points: x_mm, y_mm, height_um (painting frame). Without it the
+        height has mean ~0.
+    overlap : int
+        Halo of every tile (px, a multiple of the coarse factor); tiles are
+        blended over ``overlap`` px centred on each chunk border. Chunks must be
+        at least this large.
+    coarse_factor : int, optional
+        Block size of the coarse global solve (power of two); default: the
+        smallest one whose grid fits ``coarse_max_px`` a side.
+    laser_fusion : {"residual", "direct"}
+        See the module notes.
+    cutoff_mm : float, optional
+        Cut-off wavelength lambda_c; default ``laser_cutoff_mm(points, cutoff_factor)``.
+    smoothing : float
+        Smoothing of the thin-plate spline (scipy ``RBFInterpolator``); 0 interpolates.
+    max_slope_deg : float
+        See ``gradients_from_normals``.
+    return_info : bool
+        Also return a dict (coarse factor, cut-off, overlap, blend).
+
+    Returns
+    -------
+    dask.array.Array (y, x) float32
+        Height in um, chunked like the input. Building it runs the coarse
+        global solve (a small computation: block means of the slopes) now.
+    """
+    import dask.array as da
+    from dask.base import tokenize
+
+    _check_choice("laser_fusion", laser_fusion, LASER_FUSIONS)
+    if (normal is None) == (gradients is None):
+        raise ValueError("give either normal (3, y, x) or gradients=(p, q)")
+    if normal is not None:
+        normal = da.asarray(normal)
+        if normal.ndim != 3 or normal.shape[0] != 3:
+            raise ValueError(f"normal must be (3, y, x), got {normal.shape}")
+        normal = normal.rechunk({0: 3})
+        pq = da.map_blocks(_slopes_block, normal, chunks=((2,),) + normal.chunks[1:], dtype=np.float64,
+                           max_slope_deg=max_slope_deg, name="paintscan-slopes-" + tokenize(normal, max_slope_deg))
+        p, q = pq[0], pq[1]
+    else:
+        p, q = (da.asarray(g).astype(np.float64) for g in gradients)
+        q = q.rechunk(p.chunks)
+    if p.ndim != 2 or p.shape != q.shape:
+        raise ValueError(f"slopes must be one (y, x) shape, got {p.shape}, {q.shape}")
+    f = int(coarse_factor or default_coarse_factor(p.shape, coarse_max_px=coarse_max_px))
+    if f < 1 or f & (f - 1):
+        raise ValueError(f"coarse_factor={f} must be a power of two")
+    depth = int(overlap)
+    if depth < 0 or depth % f or depth % 2:
+        raise ValueError(f"overlap={overlap} must be an even multiple of coarse_factor={f}")
+    blend = depth // 2
+    _check_layout(p.chunks, depth, blend, f)
+
+    # the coarse global solve (computed now: a few megapixels at most)
+    coarse_chunks = tuple(tuple(-(-s // f) for s in sizes) for sizes in p.chunks)
+    def bmean(a):
+        return block_mean(a, f)
+    pc, qc = da.compute(p.map_blocks(bmean, chunks=coarse_chunks, dtype=np.float64),
+                        q.map_blocks(bmean, chunks=coarse_chunks, dtype=np.float64))
+    z_c = dct_poisson(pc, qc, pitch_mm=pitch_mm * f)
+
+    def heights_at(rc):
+        out = np.empty(len(rc))
+        half = max(256, 2 * depth)
+        for i, (r, c) in enumerate(rc):
+            r0 = max(0, int((r - half) // f) * f)
+            c0 = max(0, int((c - half) // f) * f)
+            r1, c1 = min(p.shape[0], r0 + 2 * half), min(p.shape[1], c0 + 2 * half)
+            pw, qw = da.compute(p[r0:r1, c0:c1], q[r0:r1, c0:c1])
+            tw = z_c[r0 // f:-(-r1 // f), c0 // f:-(-c1 // f)]
+            zw = pinned_window(pw, qw, tw, pitch_mm=pitch_mm, coarse_factor=f)
+            out[i] = _bilinear(zw, np.array([[r - r0, c - c0]]))[0]
+        return out
+
+    target, cut = coarse_target(z_c, laser, pitch_mm=pitch_mm, coarse_factor=f, fine_shape=p.shape,
+                                fusion=laser_fusion, cutoff_mm=cutoff_mm, cutoff_factor=cutoff_factor,
+                                smoothing=smoothing, fine_heights_at=heights_at)
+    target_da = da.from_array(target, chunks=coarse_chunks, name="paintscan-coarse-height-" + tokenize(target))
+
+    ext_chunks = tuple(tuple(s + blend * (i > 0) + blend * (i < len(sizes) - 1) for i, s in enumerate(sizes))
+                       for sizes in p.chunks)
+    token = tokenize(p, q, target, pitch_mm, f, depth)
+    pinned = da.map_overlap(
+        _stage_pinned, p, q, target_da, depth=[{0: depth, 1: depth}] * 2 + [{0: depth // f, 1: depth // f}],
+        boundary="none", trim=False, chunks=ext_chunks, dtype=np.float64, align_arrays=False,
+        pitch_mm=pitch_mm, coarse_factor=f, halo=depth, blend=blend, core_chunks=p.chunks,
+        name="paintscan-height-tiles-" + token)
+    height = da.map_overlap(
+        _stage_blend, pinned, depth={0: blend, 1: blend}, boundary="none", trim=False, chunks=p.chunks,
+        dtype=np.float32, blend=blend, core_chunks=p.chunks, name="paintscan-height-" + token)
+    if return_info:
+        return height, {"coarse_factor": f, "cutoff_mm": cut, "overlap": depth, "blend_px": 2 * blend}
+    return height
+
+
+# ---- metrics and figures (Table 1 rows, Fig. 10) -------------------------------------------
+
+def height_error_um(height, truth, mask=None, *, remove_mean: bool = False) -> dict:
+    """|dz| (um) between estimated and true heights: ``{"mean", "max", "rms", "count"}`` over a mask.
+
+    ``remove_mean`` first removes the mean difference (for heights known only
+    up to a constant, i.e. without laser points).
+    """
+    d = np.asarray(height, dtype=np.float64) - np.asarray(truth, dtype=np.float64)
+    keep = np.isfinite(d)
+    if mask is not None:
+        keep &= np.asarray(mask, dtype=bool)
+    d = d[keep]
+    if not d.size:
+        return {"mean": np.nan, "max": np.nan, "rms": np.nan, "count": 0}
+    if remove_mean:
+        d = d - d.mean()
+    a = np.abs(d)
+    return {"mean": float(a.mean()), "max": float(a.max()), "rms": float(np.sqrt((d * d).mean())),
+            "count": int(a.size)}
+
+
+def plot_height(height, *, pitch_mm: float, truth=None, laser=None, stride: int | None = None, path=None):
+    """A figure like the paper's Fig. 10: the height as a 3-D mesh (red), truth (black) if given.
+
+    ``stride`` thins the mesh (default: ~60 lines a side); ``laser`` points are
+    drawn as dots. Returns the matplotlib Figure; saved to ``path`` if given.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    z = np.asarray(height, dtype=np.float64)
+    stride = stride or max(1, max(z.shape) // 60)
+    rows, cols = np.mgrid[0:z.shape[0]:stride, 0:z.shape[1]:stride]
+    fig = plt.figure(figsize=(7, 5))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot_wireframe(cols * pitch_mm, rows * pitch_mm, z[::stride, ::stride], color="red", linewidth=0.4,
+                      label="estimated")
+    if truth is not None:
+        t = np.asarray(truth, dtype=np.float64)
+        ax.plot_wireframe(cols * pitch_mm, rows * pitch_mm, t[::stride, ::stride], color="black",
+                          linewidth=0.3, label="truth")
+    if laser is not None:
+        pts = np.asarray(laser)
+        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], color="blue", s=12, label="laser")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_zlabel("height (um)")
+    ax.invert_yaxis()  # y runs down the painting (section 3)
+    ax.legend(loc="upper left")
+    if path is not None:
+        fig.savefig(path, dpi=120, bbox_inches="tight")
+    return fig
+
+
+def synthetic_relief(shape, *, pitch_mm: float, seed: int = 0, n_strokes: int = 80) -> np.ndarray:
+    """A procedural painting relief (um) for tests and benchmarks: sag + tilt + impasto strokes.
+
+    A low-frequency canvas sag (~250 um) and tilt, and elongated strokes
+    with ridges across them (up to ~200 um, walls a few px wide): several
+    hundred um of relief, smooth enough that central differences give its
+    exact normals. Deterministic in ``seed``.
+    """
+    rng = np.random.default_rng(seed)
+    rows, cols = shape
+    y = (np.arange(rows)[:, None] + 0.0) / max(rows, cols)
+    x = (np.arange(cols)[None, :] + 0.0) / max(rows, cols)
+    z = 250.0 * np.sin(np.pi * x) * np.sin(np.pi * y) + 60.0 * x - 30.0 * y
+    scale_px = max(rows, cols)
+    for _ in range(n_strokes):
+        cx, cy = rng.uniform(0, 1, 2) * [cols / scale_px, rows / scale_px]
+        angle = rng.uniform(0, np.pi)
+        length = rng.uniform(0.03, 0.15)
+        width = max(rng.uniform(0.004, 0.015), 6.0 / scale_px)
+        amp = rng.uniform(30, 200)
+        ridges = rng.integers(2, 6)
+        reach = 0.75 * length + 2.5 * width  # beyond it the stroke is < 1e-6 of its height
+        r0, r1 = (max(0, int((cy - reach) * scale_px)), min(rows, int((cy + reach) * scale_px) + 1))
+        c0, c1 = (max(0, int((cx - reach) * scale_px)), min(cols, int((cx + reach) * scale_px) + 1))
+        if r0 >= r1 or c0 >= c1:
+            continue
+        xs, ys = x[:, c0:c1], y[r0:r1]
+        u = (xs - cx) * np.cos(angle) + (ys - cy) * np.sin(angle)
+        v = -(xs - cx) * np.sin(angle) + (ys - cy) * np.cos(angle)
+        body = np.exp(-0.5 * (u / (length / 2)) ** 8) * np.exp(-0.5 * (v / width) ** 4)
+        ridge = 1.0 - 0.3 * (0.5 - 0.5 * np.cos(np.pi * ridges * v / width))
+        z[r0:r1, c0:c1] += amp * body * ridge
+    return z

@@ -1,0 +1,380 @@
+"""Surface normals and albedo by masked Lambertian photometric stereo (Eq. 7-10).
+
+Two NumPy kernels on one tile, then a thin dask layer:
+
+- ``luminance``: each (direction, lamp) observation's RGB -> one luminance,
+  with per-lamp weights from ``luminance_weights`` (Eq. 7-8);
+- ``photometric_stereo``: per pixel, least squares over that pixel's valid
+  observations only (Eq. 9), with one albedo per lamp (default) or one shared
+  albedo (the paper's Eq. 9 as written);
+- ``normals_dask``: maps both over chunks (D, L, 3, ty, tx) -> (3, ty, tx).
+
+How one lamp's RGB becomes a luminance
+--------------------------------------
+Eq. 8 sums all six bands, but the two lamps are different observations: in
+the *opposite* geometry they light the pixel from opposite sides, and even in
+the *same* geometry one of them may be spoiled (shadow, highlight) when the
+other is not. So every (direction, lamp) pair is its own observation and its
+luminance uses that lamp's three bands only. Any fixed linear combination
+``I = w_k . rho_k`` of lamp k's white-normalised bands is Lambertian with an
+albedo of its own, ``I_jk = a_k n . l_jk / cos(i_k)`` with ``a_k = w_k . (H_k s)``
+(white normalisation divides by the flat white paper's ``cos i``). The
+normal therefore never depends on the weights, as long as each lamp has its
+own albedo ``a_k``. The weights decide only what the albedo means:
+
+- ``"per_lamp"`` (default): V(lambda) fitted by each lamp's own three
+  responses (Eq. 7 per lamp), scaled by ``1 / sum V d_lambda`` (the ``w`` of
+  Eq. 8). Each lamp's albedo then approximates the paint's luminance factor
+  (0..1); the blue lamp's fit is rougher (little long-wave light), so the
+  reported albedo is the first (white) lamp's by default.
+- ``"six_band"``: the six weights of ``instrument.fit_luminance`` split by
+  lamp (lamp k uses c_{3k..3k+2}); the lamps' albedos then add up to the
+  luminance factor (``albedo_lamp="sum"``).
+
+Photometric stereo with one albedo per lamp
+-------------------------------------------
+Per pixel, with lamp k's valid observations ``I_k`` (m_k values), light rows
+``L_k`` (m_k x 3) and 0/1 weights ``W_k`` (the validity mask), accumulate
+``A_k = L_k^T W_k L_k``, ``y_k = L_k^T W_k I_k`` and ``s_k = I_k^T W_k I_k``.
+The model is ``I_k = a_k L_k n`` with a common unit ``n``. Eliminating each
+``a_k`` from the scale-free (relative) misfit, i.e. the distance of ``L_k n``
+from the line spanned by ``I_k``, gives
+
+    min_{|n|=1}  sum_k || (1 - e_k e_k^T) W_k L_k n ||^2,   e_k = W_k I_k / |W_k I_k|
+      = n^T M n,   M = sum_k (A_k - y_k y_k^T / s_k),
+
+so ``n`` is the eigenvector of the 3 x 3 matrix ``M`` with the smallest
+eigenvalue (exact on noise-free data; it is the joint fit after normalising
+each lamp's luminance by its own albedo). ``refine`` alternating
+least-squares steps then minimise the absolute misfit
+``sum_k |I_k - a_k L_k n|^2`` (given n: ``a_k = n.y_k / n^T A_k n``; given the
+a_k: ``(sum_k a_k^2 A_k) n = sum_k a_k y_k``), each step lowering it. With
+one lamp, or both lamps sharing every light and mask, this is the plain
+Eq. 9 solution ``n ~ A^-1 y``.
+
+Conditioning: a pixel is NaN unless its valid lights hold 3 non-coplanar
+ones (``lambda_min / lambda_max`` of ``G = sum_k A_k`` at least ``min_rcond``)
+and the per-lamp albedos leave ``n`` determined (the second eigenvalue of
+``M``, over ``lambda_max(G)``, at least ``min_rcond``: two lights of one lamp
+and one of the other, say, are not enough). Normals facing away from the
+sensor (nz <= 0) are NaN too.
+
+References
+----------
+Woodham, R. J. (1980), "Photometric method for determining surface
+orientation from multiple images", Opt. Eng. 19(1), doi:10.1117/12.7972479.
+Tominaga, S. et al., the seed paper, Eq. 7-10.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .instrument import fit_luminance
+
+LUMINANCE_METHODS = ("per_lamp", "six_band")
+ALBEDO_MODELS = ("per_lamp", "shared")
+DEFAULT_MIN_RCOND = 1e-3
+"""Smallest accepted eigenvalue ratio: three distinct Eq. 10 lights give >= 0.007 (0, 45, 90 deg), any coplanar set 0."""
+
+_BATCH = 1 << 17  # pixels per vectorised batch: bounds the 3x3-per-pixel temporaries (~30 MB)
+
+
+def _check_choice(name, value, choices):
+    if value not in choices:
+        raise ValueError(f"{name}={value!r}: choose one of {', '.join(map(repr, choices))}")
+
+
+def luminance_weights(H, *, n_lamps: int = 2, method: str = "per_lamp") -> np.ndarray:
+    """Weights (lamps, 3) turning one lamp's white-normalised RGB into a luminance (Eq. 7-8).
+
+    Parameters
+    ----------
+    H : (3 * n_lamps, 61) array_like
+        Response matrix of ``instrument.response_matrix``, bands lamp-major.
+    n_lamps : int
+        Number of lamps.
+    method : {"per_lamp", "six_band"}
+        ``"per_lamp"``: V(lambda) fitted by each lamp's three responses alone;
+        ``"six_band"``: the six-band fit of Eq. 7 split by lamp. The scale
+        (Eq. 8's ``w``) makes a perfect white diffuser, flat, read luminance 1
+        under each lamp (``"per_lamp"``) or summed over the lamps
+        (``"six_band"``): the albedo is then a luminance factor, exact for
+        neutral greys. (``sum V d_lambda`` would not do: a lamp with a spiky
+        spectrum fits V's shape but not its integral.)
+
+    Returns
+    -------
+    ndarray (n_lamps, 3) float64
+    """
+    _check_choice("method", method, LUMINANCE_METHODS)
+    H = np.asarray(H, dtype=np.float64)
+    if H.ndim != 2 or H.shape[0] != 3 * n_lamps:
+        raise ValueError(f"H must be ({3 * n_lamps}, 61) for {n_lamps} lamps, got {H.shape}")
+    ones = np.ones(H.shape[1])
+    if method == "six_band":
+        c = fit_luminance(H).weights
+        return (c / (c @ (H @ ones))).reshape(n_lamps, 3)
+    rows = []
+    for k in range(n_lamps):
+        Hk = H[3 * k:3 * k + 3]
+        c = fit_luminance(Hk).weights
+        rows.append(c / (c @ (Hk @ ones)))
+    return np.stack(rows)
+
+
+def luminance(aligned, weights) -> np.ndarray:
+    """Luminance of every observation: ``I_jk = sum_c w_kc rho_jkc`` (Eq. 8, per lamp).
+
+    Parameters
+    ----------
+    aligned : (D, L, 3, ...) array_like
+        White-normalised values (direction, lamp, channel, y, x); NaN stays NaN.
+    weights : (L, 3) array_like
+        From ``luminance_weights``.
+
+    Returns
+    -------
+    ndarray (D, L, ...) float64
+    """
+    aligned = np.asarray(aligned)
+    weights = np.asarray(weights, dtype=np.float64)
+    if aligned.ndim < 3 or aligned.shape[2] != 3 or weights.shape != (aligned.shape[1], 3):
+        raise ValueError(f"aligned (D, L, 3, ...) and weights (L, 3) disagree: {aligned.shape}, {weights.shape}")
+    return np.einsum("dlc...,lc->dl...", aligned.astype(np.float64, copy=False), weights)
+
+
+def _solve3(B, c):
+    """Batched 3x3 solve with a tiny ridge so that rejected pixels cannot raise."""
+    ridge = 1e-12 * np.trace(B, axis1=-2, axis2=-1)[..., None, None] * np.eye(3) + 1e-300 * np.eye(3)
+    return np.linalg.solve(B + ridge, c[..., None])[..., 0]
+
+
+def _ps_batch(I, w, light, albedo_model, min_rcond, refine):
+    """Photometric stereo on P pixels: I, w (D, L, P); light (D, L, 3) -> n (P, 3), a (L, P), ok (P,)."""
+    wI = w * I
+    A = np.einsum("dkp,dka,dkb->kpab", w, light, light)  # (L, P, 3, 3)
+    y = np.einsum("dkp,dka->kpa", wI, light)  # (L, P, 3)
+    s = np.einsum("dkp,dkp->kp", wI, I)  # (L, P)
+    lit = s > 0  # a lamp with no valid (or only black) observations says nothing about n
+    A = np.where(lit[..., None, None], A, 0.0)
+    y = np.where(lit[..., None], y, 0.0)
+    G = A.sum(axis=0)
+    g = np.linalg.eigvalsh(G)  # ascending
+    gmax = np.maximum(g[:, 2], 1e-300)
+    ok = g[:, 0] / gmax >= min_rcond
+
+    if albedo_model == "shared":
+        m = _solve3(G, y.sum(axis=0))
+        norm = np.linalg.norm(m, axis=1)
+        n = m / np.maximum(norm, 1e-300)[:, None]
+        a = np.broadcast_to(norm, (A.shape[0], norm.size)).copy()
+        ok &= norm > 0
+        return n, a, ok
+
+    M = (A - np.where(lit[..., None, None], y[..., :, None] * y[..., None, :]
+                      / np.where(lit, s, 1.0)[..., None, None], 0.0)).sum(axis=0)
+    mvals, mvecs = np.linalg.eigh(M)
+    ok &= mvals[:, 1] / gmax >= min_rcond
+    n = mvecs[:, :, 0]
+    n *= np.where(np.einsum("kpa,pa->p", y, n) < 0, -1.0, 1.0)[:, None]
+
+    def albedos(n):
+        num = np.einsum("kpa,pa->kp", y, n)
+        den = np.einsum("pa,kpab,pb->kp", n, A, n)
+        return np.where(lit & (den > 0), num / np.where(den > 0, den, 1.0), 0.0)
+
+    for _ in range(refine):
+        a = albedos(n)
+        m = _solve3(np.einsum("kp,kpab->pab", a * a, A), np.einsum("kp,kpa->pa", a, y))
+        n = m / np.maximum(np.linalg.norm(m, axis=1), 1e-300)[:, None]
+    a = albedos(n)
+    ok &= a.max(axis=0) > 0
+    return n, a, ok
+
+
+def photometric_stereo(luminance, valid, light, *, albedo_model: str = "per_lamp",
+                       min_rcond: float = DEFAULT_MIN_RCOND, refine: int = 3):
+    """Unit normals and albedo by least squares over each pixel's valid observations (Eq. 9).
+
+    Parameters
+    ----------
+    luminance : (D, L, ...) array_like
+        Luminance of each (direction, lamp) observation (``luminance``);
+        NaN counts as invalid.
+    valid : (D, L, ...) array_like of bool
+        Observations kept by data selection (W in the normal equations).
+    light : (D, L, 3) array_like
+        Unit light vectors l_jk in the painting frame (the columns of L in Eq. 10).
+    albedo_model : {"per_lamp", "shared"}
+        ``"per_lamp"``: each lamp has its own albedo a_k (see the module notes);
+        ``"shared"``: one albedo for every observation, Eq. 9 as the paper writes it.
+    min_rcond : float
+        Conditioning threshold of the per-pixel light matrix (module notes).
+    refine : int
+        Alternating least-squares steps after the closed-form start (``"per_lamp"``).
+
+    Returns
+    -------
+    normal : ndarray (3, ...) float32
+        Unit normal (x, y, z), nz > 0; NaN where rejected.
+    albedo : ndarray (L, ...) float32
+        Per-lamp albedo ``a_k cos(i_k)`` (i_k: the lamp's mean incidence), i.e. the
+        luminance a flat facet of the same paint reads; NaN where rejected.
+
+    Examples
+    --------
+    >>> from paintscan_dask.conventions import light_vector
+    >>> l = light_vector([0, 90, 180, 270], 45)[:, None, :]          # (4 directions, 1 lamp, 3)
+    >>> n_true = np.array([0.3, -0.2, 0.933]); n_true /= np.linalg.norm(n_true)
+    >>> I = 0.5 * (l @ n_true)[..., None]                             # one pixel
+    >>> n, a = photometric_stereo(I, np.ones_like(I, bool), l)
+    >>> np.allclose(n[:, 0], n_true, atol=1e-6), round(float(a[0, 0]), 4)
+    (True, 0.3536)
+    """
+    _check_choice("albedo_model", albedo_model, ALBEDO_MODELS)
+    I = np.asarray(luminance, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+    light = np.asarray(light, dtype=np.float64)
+    if I.ndim < 2 or valid.shape != I.shape or light.shape != I.shape[:2] + (3,):
+        raise ValueError(f"luminance {I.shape}, valid {valid.shape} and light {light.shape} must be "
+                         "(D, L, ...), (D, L, ...) and (D, L, 3)")
+    D, L, *shape = I.shape
+    P = int(np.prod(shape, dtype=np.int64))
+    w = (valid & np.isfinite(I)).reshape(D, L, P)
+    I = np.where(w, I.reshape(D, L, P), 0.0)
+    normal = np.full((3, P), np.nan, dtype=np.float32)
+    albedo = np.full((L, P), np.nan, dtype=np.float32)
+    cos_i = light[..., 2].mean(axis=0)  # (L,)
+    for start in range(0, P, _BATCH):
+        sl = slice(start, min(start + _BATCH, P))
+        n, a, ok = _ps_batch(I[:, :, sl], w[:, :, sl].astype(np.float64), light, albedo_model, min_rcond, refine)
+        ok &= n[:, 2] > 0
+        normal[:, sl] = np.where(ok, n.T, np.nan)
+        albedo[:, sl] = np.where(ok, a * cos_i[:, None], np.nan)
+    return normal.reshape(3, *shape), albedo.reshape(L, *shape)
+
+
+def normals_from_observations(aligned, valid, light, *, weights, albedo_lamp=0, **ps_options) -> np.ndarray:
+    """Tile kernel: aligned (D, L, 3, ...) -> stacked ``[nx, ny, nz, albedo]`` (4, ...) float32.
+
+    ``albedo_lamp`` picks the reported albedo: a lamp index, or ``"sum"``
+    (for ``"six_band"`` weights). ``ps_options`` go to ``photometric_stereo``.
+    """
+    lum = luminance(aligned, weights)
+    normal, albedo = photometric_stereo(lum, valid, light, **ps_options)
+    chosen = albedo.sum(axis=0) if albedo_lamp == "sum" else albedo[albedo_lamp]
+    return np.concatenate([normal, chosen[None]], axis=0)
+
+
+def normals_dask(aligned, valid, light, *, weights, albedo_lamp=0, albedo_model: str = "per_lamp",
+                 min_rcond: float = DEFAULT_MIN_RCOND, refine: int = 3):
+    """Dask layer: normals and albedo of a whole painting, chunk by chunk.
+
+    Parameters
+    ----------
+    aligned : dask.array.Array (D, L, 3, y, x)
+        White-normalised values; direction, lamp and channel axes are made
+        one chunk each (the kernel needs whole stacks), y/x chunks are kept.
+    valid : dask.array.Array or ndarray (D, L, y, x) bool
+        Rechunked to ``aligned``'s spatial chunks.
+    light : (D, L, 3) array_like
+        Unit light vectors in the painting frame.
+    weights : (L, 3) array_like
+        ``luminance_weights``.
+    albedo_lamp : int or "sum"
+    albedo_model, min_rcond, refine
+        As in ``photometric_stereo``; checked now, not during the compute.
+
+    Returns
+    -------
+    normal : dask.array.Array (3, y, x) float32
+    albedo : dask.array.Array (y, x) float32
+        Both slices of one blockwise graph: compute or store them together
+        (``dask.compute`` / one ``store``) to run each chunk once.
+    """
+    import dask.array as da
+    from dask.base import tokenize
+
+    _check_choice("albedo_model", albedo_model, ALBEDO_MODELS)
+    aligned = da.asarray(aligned)
+    if aligned.ndim != 5 or aligned.shape[2] != 3:
+        raise ValueError(f"aligned must be (direction, lamp, channel=3, y, x), got {aligned.shape}")
+    D, L = aligned.shape[:2]
+    light = np.asarray(light, dtype=np.float64)
+    weights = np.asarray(weights, dtype=np.float64)
+    if light.shape != (D, L, 3) or weights.shape != (L, 3):
+        raise ValueError(f"light must be {(D, L, 3)} and weights {(L, 3)}, got {light.shape}, {weights.shape}")
+    if albedo_lamp != "sum" and not (isinstance(albedo_lamp, (int, np.integer)) and 0 <= albedo_lamp < L):
+        raise ValueError(f"albedo_lamp={albedo_lamp!r}: a lamp index 0..{L - 1} or 'sum'")
+    valid = da.asarray(valid)
+    if valid.shape != (D, L) + aligned.shape[3:]:
+        raise ValueError(f"valid must be {(D, L) + aligned.shape[3:]}, got {valid.shape}")
+    aligned = aligned.rechunk({0: D, 1: L, 2: 3})
+    valid = valid.rechunk((D, L) + aligned.chunks[3:])
+    stacked = da.blockwise(
+        normals_from_observations, "cyx", aligned, "dlkyx", valid, "dlyx",
+        new_axes={"c": 4}, concatenate=True, dtype=np.float32, light=light, weights=weights,
+        albedo_lamp=albedo_lamp, albedo_model=albedo_model, min_rcond=min_rcond, refine=refine,
+        name="paintscan-normals-" + tokenize(aligned, valid, light, weights, albedo_lamp,
+                                                     albedo_model, min_rcond, refine))
+    return stacked[:3], stacked[3]
+
+
+# ---- metrics and figures (Table 1 rows, Fig. 9) --------------------------------------------
+
+def angular_error_deg(normal, truth, mask=None) -> dict:
+    """Angle (degrees) between estimated and true unit normals (3, ...): mean, max, min over a mask.
+
+    Pixels where either is NaN are left out; ``mask`` (bool, ...) restricts
+    further. Returns ``{"mean", "max", "min", "count"}`` (Table 1's normal rows).
+    """
+    n = np.asarray(normal, dtype=np.float64)
+    t = np.asarray(truth, dtype=np.float64)
+    cos = np.sum(n * t, axis=0) / (np.linalg.norm(n, axis=0) * np.linalg.norm(t, axis=0))
+    # atan2 of |n x t| and n.t keeps precision at small angles
+    cross = np.linalg.norm(np.cross(n, t, axis=0), axis=0)
+    angle = np.degrees(np.arctan2(cross, np.sum(n * t, axis=0)))
+    keep = np.isfinite(cos)
+    if mask is not None:
+        keep &= np.asarray(mask, dtype=bool)
+    a = angle[keep]
+    if not a.size:
+        return {"mean": np.nan, "max": np.nan, "min": np.nan, "count": 0}
+    return {"mean": float(a.mean()), "max": float(a.max()), "min": float(a.min()), "count": int(a.size)}
+
+
+def normal_map_rgb(normal, *, method: str = "hsv", max_slant_deg: float = 45.0) -> np.ndarray:
+    """An RGB image (..., 3) in 0..1 of unit normals (3, ...), for figures like the paper's Fig. 9.
+
+    ``"hsv"`` (default, as Fig. 9): the vertical normal is white; hue gives
+    the azimuth of the tilt (0 deg, toward +x: red; 120 deg: green; 240 deg:
+    blue, angles from +x toward +y as in section 3) and saturation the slant,
+    full at ``max_slant_deg``. ``"rgb"``: ``(n + 1) / 2`` (vertical: light
+    blue). NaN normals are black.
+    """
+    from matplotlib.colors import hsv_to_rgb
+
+    n = np.asarray(normal, dtype=np.float64)
+    if method == "rgb":
+        rgb = np.moveaxis((n + 1.0) / 2.0, 0, -1)
+    elif method == "hsv":
+        azimuth = np.mod(np.arctan2(n[1], n[0]), 2 * np.pi) / (2 * np.pi)
+        slant = np.degrees(np.arccos(np.clip(n[2], -1.0, 1.0)))
+        hsv = np.stack([np.nan_to_num(azimuth), np.clip(np.nan_to_num(slant) / max_slant_deg, 0, 1),
+                        np.ones_like(azimuth)], axis=-1)
+        rgb = hsv_to_rgb(hsv)
+    else:
+        raise ValueError(f"method={method!r}: choose 'hsv' or 'rgb'")
+    rgb = np.where(np.isfinite(n).all(axis=0)[..., None], rgb, 0.0)
+    return np.clip(rgb, 0.0, 1.0)
+
+
+def normal_map_legend(size: int = 129, **options) -> np.ndarray:
+    """The colour key of ``normal_map_rgb``: a hemisphere seen from above (size, size, 3)."""
+    u = np.linspace(-1, 1, size)
+    x, y = np.meshgrid(u, u)  # y down the image, as in section 3
+    r2 = x * x + y * y
+    n = np.stack([x, y, np.sqrt(np.clip(1 - r2, 0, 1))])
+    n[:, r2 > 1] = np.nan
+    return normal_map_rgb(n, **options)

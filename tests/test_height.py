@@ -1,0 +1,168 @@
+"""Integration of slopes, seamless tiling and laser fusion (height.py) on known surfaces."""
+
+from __future__ import annotations
+
+import dask
+import dask.array as da
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from paintscan_dask.conventions import UM_PER_MM, normals_from_gradients, normals_from_height
+from paintscan_dask.height import (block_mean, dct_poisson, gradients_from_normals, height_dask, height_error_um,
+                                   height_global, laser_cutoff_mm, plot_height, synthetic_relief)
+
+PITCH = 0.05  # mm
+
+
+def bumps(shape, pitch=PITCH):
+    """Gaussian bumps plus a tilt (um) and their exact analytic slopes."""
+    y, x = np.mgrid[0:shape[0], 0:shape[1]] * pitch  # mm
+    z = 2.0 * UM_PER_MM * 0.01 * x - 5.0 * y  # 20 um/mm up toward +x, 5 um/mm down toward +y
+    dzdx = np.full(shape, 20.0 / UM_PER_MM)
+    dzdy = np.full(shape, -5.0 / UM_PER_MM)
+    for cx, cy, s, a in [(1.0, 1.2, 0.4, 150.0), (2.2, 0.8, 0.3, -80.0), (1.8, 2.0, 0.5, 120.0)]:
+        g = a * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * s * s))
+        z = z + g
+        dzdx += g * -(x - cx) / s**2 / UM_PER_MM
+        dzdy += g * -(y - cy) / s**2 / UM_PER_MM
+    return z, dzdx, dzdy
+
+
+def test_height_rises_toward_plus_x_from_positive_p_and_normals_lean_back():
+    z = dct_poisson(np.full((8, 10), 0.02), np.zeros((8, 10)), pitch_mm=PITCH)
+    assert np.all(np.diff(z, axis=1) > 0) and np.allclose(np.diff(z, axis=0), 0)
+    np.testing.assert_allclose(np.diff(z, axis=1), 0.02 * PITCH * UM_PER_MM)
+    n = normals_from_height(z, PITCH)
+    assert np.all(n[0] < 0)  # a surface rising toward +x has nx < 0
+    p, q = gradients_from_normals(n)
+    np.testing.assert_allclose(p, 0.02, rtol=1e-9)
+    np.testing.assert_allclose(q, 0.0, atol=1e-12)
+
+
+def test_analytic_surface_is_recovered_up_to_a_constant():
+    z, p, q = bumps((64, 72))
+    got = dct_poisson(p, q, pitch_mm=PITCH)
+    assert abs(got.mean()) < 1e-9
+    err = height_error_um(got, z, remove_mean=True)
+    assert err["rms"] < 0.1 and err["max"] < 0.5, err  # ~150 um of relief
+
+
+def test_discretely_integrable_slopes_are_exact():
+    z = np.random.default_rng(0).normal(0, 50, (20, 30))
+    h = PITCH * UM_PER_MM
+    # slopes whose link averages are exactly z's differences do not exist in general; check the
+    # least-squares property instead: the residual is orthogonal to every height change
+    p = np.gradient(z, h, axis=1)
+    q = np.gradient(z, h, axis=0)
+    got = dct_poisson(p, q, pitch_mm=PITCH)
+    gx = 0.5 * h * (p[:, 1:] + p[:, :-1]) - np.diff(got, axis=1)
+    gy = 0.5 * h * (q[1:] + q[:-1]) - np.diff(got, axis=0)
+    grad = np.zeros_like(z)  # D^T r = 0 at the optimum
+    grad[:, :-1] -= gx
+    grad[:, 1:] += gx
+    grad[:-1] -= gy
+    grad[1:] += gy
+    assert np.abs(grad).max() < 1e-8 * np.abs(z).max()
+
+
+def test_holes_get_a_zero_slope():
+    n = normals_from_gradients(np.full((6, 6), 0.1), np.zeros((6, 6)))
+    n[:, 2:4, 2:4] = np.nan
+    n[2, 0, 0] = -0.1  # facing away: a hole too
+    p, q = gradients_from_normals(n)
+    assert p[2, 2] == 0 and p[0, 0] == 0 and p[5, 5] == pytest.approx(0.1)
+    assert np.isfinite(dct_poisson(p, q, pitch_mm=PITCH)).all()
+
+
+def noisy_relief(n=1024, seed=0):
+    """A relief of several hundred um and its slopes, with smooth non-integrable errors."""
+    z = synthetic_relief((n, n), pitch_mm=PITCH, seed=seed)
+    q, p = np.gradient(z, PITCH * UM_PER_MM)
+    err = ndimage.gaussian_filter(np.random.default_rng(seed).normal(0, 1, z.shape), 6)
+    return z, p + 0.2 * err, q
+
+
+def test_tiled_equals_global_within_half_a_micrometre():
+    z, p, q = noisy_relief(1024)
+    assert np.ptp(z) > 300
+    with dask.config.set(scheduler="threads"):
+        tiled = height_dask(gradients=(da.from_array(p, chunks=256), da.from_array(q, chunks=256)), pitch_mm=PITCH,
+                            overlap=64, coarse_factor=8).compute()
+    ref, _ = height_global(p, q, pitch_mm=PITCH, coarse_factor=8)
+    d = tiled - ref
+    d -= d.mean()
+    band = np.zeros(d.shape, bool)
+    for edge in range(256, 1024, 256):
+        band[edge - 32:edge + 32] = band[:, edge - 32:edge + 32] = True
+    rms, band_max = np.sqrt(np.mean(d * d)), np.abs(d[band]).max()
+    assert rms < 0.5 and band_max < 1.0, (rms, band_max)
+    # no seam: the step across a chunk border is no larger than the reference's own
+    step = np.abs(np.diff(tiled, axis=1)[:, 255])
+    assert np.all(step <= np.abs(np.diff(ref, axis=1)[:, 255]) + 0.5)
+
+
+def test_chunked_equals_unchunked_with_ragged_chunks():
+    z, p, q = noisy_relief(360, seed=2)
+    one = height_dask(gradients=(da.from_array(p, chunks=-1), da.from_array(q, chunks=-1)), pitch_mm=PITCH,
+                      overlap=32, coarse_factor=4).compute()
+    ragged = height_dask(gradients=(da.from_array(p, chunks=(128, 96)), da.from_array(q, chunks=(128, 96))),
+                         pitch_mm=PITCH, overlap=32, coarse_factor=4)
+    assert ragged.chunks == ((128, 128, 104), (96, 96, 96, 72)) and ragged.dtype == np.float32
+    d = ragged.compute() - one
+    assert np.sqrt(np.mean((d - d.mean()) ** 2)) < 0.1 and abs(d.mean()) < 0.1
+
+
+def test_laser_points_pin_the_absolute_height_and_the_low_frequencies():
+    n = 512
+    z = synthetic_relief((n, n), pitch_mm=PITCH, seed=4) + 1000.0  # absolute level only the laser knows
+    q, p_true = np.gradient(z, PITCH * UM_PER_MM)
+    y, x = np.mgrid[0:n, 0:n] * PITCH
+    p = p_true + 0.004  # a slope bias: a tilt the normals get wrong (0.23 deg)
+    g = np.linspace(2, 23, 5)
+    laser = np.array([[gx, gy, 0.0] for gx in g for gy in g])
+    laser[:, 2] = ndimage.map_coordinates(z, [laser[:, 1] / PITCH, laser[:, 0] / PITCH], order=1)
+    assert laser_cutoff_mm(laser[:, :2]) == pytest.approx(2 * 21 / 4)
+    plain = height_dask(gradients=(da.from_array(p, chunks=256), da.from_array(q, chunks=256)), pitch_mm=PITCH,
+                        overlap=64, coarse_factor=4).compute()
+    means = {}
+    for fusion in ("residual", "direct"):
+        fused, info = height_dask(gradients=(da.from_array(p, chunks=256), da.from_array(q, chunks=256)),
+                                  pitch_mm=PITCH, overlap=64, coarse_factor=4, laser=laser, laser_fusion=fusion,
+                                  return_info=True)
+        fused = fused.compute()
+        inner = (x > 2) & (x < 23) & (y > 2) & (y < 23)
+        err = height_error_um(fused, z, inner)
+        # the best possible is the discretisation error of integrating the unbiased slopes; the laser
+        # misfits carry that error at the points too, and the spline spreads it over ~lambda_c
+        ideal = height_error_um(height_global(p_true, q, pitch_mm=PITCH)[0], z, inner, remove_mean=True)
+        means[fusion] = err["mean"]
+        assert info["cutoff_mm"] == pytest.approx(10.5)
+    assert means["residual"] < ideal["mean"] + 2.0, (means, ideal)
+    # the paper's direct spline of the heights aliases the strokes hit by the points into the low band
+    assert means["direct"] > 3 * means["residual"]
+    tilt = height_error_um(plain, z, inner, remove_mean=True)
+    assert tilt["mean"] > 10  # the uncorrected tilt
+
+
+def test_height_from_normals_and_parameter_checks():
+    z, p, q = bumps((128, 128))
+    normal = da.from_array(normals_from_gradients(p, q).astype(np.float32), chunks=(3, 64, 64))
+    got = height_dask(normal, pitch_mm=PITCH, overlap=32, coarse_factor=4).compute()
+    assert height_error_um(got, z, remove_mean=True)["rms"] < 0.5
+    with pytest.raises(ValueError, match="either"):
+        height_dask(normal, gradients=(p, q), pitch_mm=PITCH)
+    with pytest.raises(ValueError, match="multiple"):
+        height_dask(normal, pitch_mm=PITCH, overlap=30, coarse_factor=4)
+    with pytest.raises(ValueError, match="laser_fusion"):
+        height_dask(normal, pitch_mm=PITCH, laser_fusion="fft")
+    assert block_mean(np.arange(12.0).reshape(3, 4), 2).shape == (2, 2)
+
+
+def test_fig_10_plot(tmp_path):
+    z, _, _ = bumps((40, 40))
+    fig = plot_height(z, pitch_mm=PITCH, truth=z + 5, path=tmp_path / "h.png")
+    assert (tmp_path / "h.png").stat().st_size > 1000
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)

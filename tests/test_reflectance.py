@@ -1,0 +1,358 @@
+"""Reflectance estimation: combining observations, noise, estimators, dask layer, report helpers."""
+
+from __future__ import annotations
+
+import dask.array as da
+import numpy as np
+import pytest
+
+from paintscan_dask import reflectance as rf
+from paintscan_dask.conventions import WAVELENGTHS, painting_light_vector
+from paintscan_dask.errors import PaintscanError
+from paintscan_dask.instrument import response_matrix, responses_from_parts
+from paintscan_dask.priors import DEFAULT_PRIOR_SETS, Prior, default_prior, km_mix, km_mixtures
+from paintscan_dask.spectra import camera_sensitivities, illuminant_spd, reflectance_set
+
+DIRECTIONS = np.arange(0, 360, 45)
+N_WL = WAVELENGTHS.size
+
+
+def blue_filter():
+    return 0.12 + 0.88 / (1.0 + np.exp((WAVELENGTHS - 500.0) / 30.0))
+
+
+@pytest.fixture(scope="module")
+def H():
+    lamps = [illuminant_spd("FL11"), illuminant_spd("FL3.15") * blue_filter()]
+    return response_matrix(responses_from_parts(lamps, camera_sensitivities()))
+
+
+@pytest.fixture(scope="module")
+def small_prior():
+    """A small prior (fast for the adaptive method): one measured set and its KM mixtures."""
+    measured = reflectance_set("cie1995-tcs")
+    return Prior(np.vstack([measured, km_mixtures(measured, concentrations=(0.5,))]), name="test")
+
+
+def lights(incidence=45.0, lamp_azimuths=(0.0, 0.0)):
+    return painting_light_vector(np.asarray(lamp_azimuths)[None, :], incidence, DIRECTIONS[:, None])
+
+
+def stack_from_rho(rho, normal=None, incidence=45.0):
+    """Lambertian observations (D, 2, 3, y, x) of band values rho (6, y, x) under the 8 directions."""
+    light = lights(incidence)
+    shade = rf.shading_factors(normal, light, incidence)  # (D, 2, y, x) or (D, 2, 1, 1)
+    obs = rho.reshape(2, 3, *rho.shape[1:])[None] * shade[:, :, None]
+    obs = np.broadcast_to(obs, (len(DIRECTIONS), 2, 3, *rho.shape[1:])).copy()
+    valid = np.broadcast_to(shade > 0, (len(DIRECTIONS), 2, *rho.shape[1:])).copy()
+    return obs, valid, light
+
+
+# ------------------------------------------------------------------ combine_observations
+
+def test_flat_surface_is_the_plain_direction_average():
+    rng = np.random.default_rng(0)
+    aligned = rng.uniform(0.5, 1.5, (8, 2, 3, 4, 5))
+    valid = np.ones((8, 2, 4, 5), bool)
+    rho, count = rf.combine_observations(aligned, valid, None, lights(), 45.0)
+    assert rho.shape == (6, 4, 5) and count.shape == (2, 4, 5)
+    np.testing.assert_allclose(rho, aligned.mean(axis=0).reshape(6, 4, 5))
+    np.testing.assert_array_equal(count, 8)
+
+
+@pytest.mark.parametrize("tilt", [(0.3, -0.2), (-0.5, 0.4), (0.0, 0.7)])
+def test_shading_correction_makes_a_tilted_surface_read_as_the_flat_one(tilt):
+    rho = np.linspace(0.5, 3.0, 6).reshape(6, 1, 1)
+    n = np.array([-tilt[0], -tilt[1], 1.0])
+    normal = (n / np.linalg.norm(n)).reshape(3, 1, 1)
+    aligned, valid, light = stack_from_rho(rho, normal)
+    assert not np.allclose(aligned.mean(axis=0).reshape(6, 1, 1), rho)  # the paper's average is off
+    combined, count = rf.combine_observations(aligned, valid, normal, light, 45.0)
+    np.testing.assert_allclose(combined, rho, rtol=1e-12)
+    assert np.all(count < 8)
+
+
+def test_weakly_lit_and_invalid_and_uncovered_observations_are_dropped():
+    aligned = np.full((8, 2, 3, 1, 3), 1.0)
+    valid = np.ones((8, 2, 1, 3), bool)
+    aligned[0, 0, :, 0, 0] = 50.0  # a highlight that data selection dropped
+    valid[0, 0, 0, 0] = False
+    aligned[1, 0, 1, 0, 1] = np.nan  # uncovered, though marked valid
+    valid[:, 1, 0, 2] = False  # no blue observation at all
+    rho, count = rf.combine_observations(aligned, valid, None, lights(), 45.0)
+    np.testing.assert_allclose(rho[:3, 0, :2], 1.0)
+    assert count[0, 0, 0] == 7 and count[0, 0, 1] == 7
+    assert np.all(np.isnan(rho[3:, 0, 2])) and count[1, 0, 2] == 0
+    # a normal tilted so far from a lamp that n.l / cos i < MIN_SHADING: those observations go
+    n = np.array([0.9, 0.0, 0.436])
+    normal = np.broadcast_to((n / np.linalg.norm(n))[:, None, None], (3, 1, 3))
+    shade = rf.shading_factors(normal, lights(), 45.0)
+    _, count = rf.combine_observations(np.ones((8, 2, 3, 1, 3)), np.ones((8, 2, 1, 3), bool), normal, lights(), 45.0)
+    np.testing.assert_allclose(count[0, 0, 0], np.sum(np.where(shade[:, 0, 0, 0] >= rf.MIN_SHADING,
+                                                               shade[:, 0, 0, 0], 0) ** 2))
+
+
+def test_shape_errors_name_the_argument():
+    with pytest.raises(PaintscanError, match="valid"):
+        rf.combine_observations(np.ones((8, 2, 3, 2, 2)), np.ones((8, 2, 2, 3), bool), None, lights())
+    with pytest.raises(PaintscanError, match="light"):
+        rf.combine_observations(np.ones((8, 2, 3, 2, 2)), np.ones((8, 2, 2, 2), bool), None, lights()[:4])
+
+
+# ------------------------------------------------------------------ noise_variance
+
+def test_noise_variance_recovers_the_simulated_noise():
+    rng = np.random.default_rng(1)
+    sigma = np.array([0.01, 0.02, 0.03, 0.015, 0.025, 0.005])
+    rho = rng.uniform(1, 3, (6, 60, 60))
+    n = np.array([0.2, -0.1, 1.0])
+    normal = np.broadcast_to((n / np.linalg.norm(n))[:, None, None], (3, 60, 60))
+    aligned, valid, light = stack_from_rho(rho, normal)
+    aligned += sigma.reshape(1, 2, 3, 1, 1) * rng.standard_normal(aligned.shape)
+    valid[rng.uniform(size=valid.shape) < 0.3] = False  # a mix of counts per pixel
+    est = rf.noise_variance(aligned, valid, normal, light, 45.0)
+    np.testing.assert_allclose(np.sqrt(est), sigma, rtol=0.05)
+
+
+def test_noise_variance_without_repeats_is_nan():
+    aligned = np.ones((8, 2, 3, 2, 2))
+    valid = np.zeros((8, 2, 2, 2), bool)
+    valid[0] = True
+    assert np.all(np.isnan(rf.noise_variance(aligned, valid, None, lights())))
+
+
+# ------------------------------------------------------------------ estimators
+
+def test_wiener_without_noise_reproduces_rho_exactly(H, small_prior):
+    rng = np.random.default_rng(2)
+    rho = rng.uniform(0.2, 1.0, (6, 5)) * H.sum(axis=1)[:, None]
+    s = rf.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=0.0)
+    np.testing.assert_allclose(H @ s, rho, rtol=1e-9)
+
+
+@pytest.mark.parametrize("method", list(rf.METHODS))
+def test_a_spectrum_in_the_span_of_the_prior_is_recovered(H, method):
+    basis = reflectance_set("cie1995-tcs")[:4]
+    prior = Prior(basis, name="four")
+    s_true = np.array([0.3, 0.2, 0.3, 0.2]) @ basis  # convex: in the span and the affine hull
+    s = rf.estimate_reflectance(H @ s_true, H, method=method, prior=prior, noise=1e-10)
+    np.testing.assert_allclose(s, s_true, atol=1e-4)
+
+
+@pytest.mark.parametrize("method", list(rf.METHODS))
+def test_measured_spectra_are_estimated_closely_through_the_scanner(H, small_prior, method):
+    truth = reflectance_set("nist-cqs")  # not in the prior
+    s = rf.estimate_reflectance((truth @ H.T).T, H, method=method, prior=small_prior, noise=1e-6)
+    assert np.sqrt(np.mean((s.T - truth) ** 2, axis=1)).mean() < 0.06
+
+
+@pytest.mark.parametrize("method", list(rf.METHODS))
+def test_nan_in_nan_out_dtype_and_dims_kept(H, small_prior, method):
+    rho = np.tile((reflectance_set("nist-cqs")[:6] @ H.T).T[:, :, None], (1, 1, 2)).astype(np.float32)
+    rho[:, 1, 1] = np.nan
+    s = rf.estimate_reflectance(rho, H, method=method, prior=small_prior, noise=1e-4)
+    assert s.shape == (N_WL, 6, 2) and s.dtype == np.float32
+    assert np.all(np.isnan(s[:, 1, 1]))
+    assert np.isfinite(np.delete(s.reshape(N_WL, -1), 3, axis=1)).all()
+    s64 = rf.estimate_reflectance(rho.astype(np.float64), H, method=method, prior=small_prior, noise=1e-4)
+    assert s64.dtype == np.float64
+
+
+@pytest.mark.parametrize("method", ["wiener", "centred-wiener", "adaptive-wiener"])
+def test_lamp_fallback_uses_the_other_lamps_three_bands(H, small_prior, method):
+    truth = reflectance_set("nist-cqs")[:3]
+    rho = (truth @ H.T).T  # (6, 3)
+    partial = rho.copy()
+    partial[3:, 0] = np.nan  # no blue observation
+    partial[:3, 1] = np.nan  # no white observation
+    s = rf.estimate_reflectance(partial, H, method=method, prior=small_prior, noise=1e-4)
+    for pixel, bands in ((0, slice(0, 3)), (1, slice(3, 6))):
+        alone = rf.estimate_reflectance(rho[bands, pixel], H[bands], method=method, prior=small_prior,
+                                        noise=1e-4)
+        np.testing.assert_allclose(s[:, pixel], alone, rtol=1e-7, atol=1e-9)
+    full = rf.estimate_reflectance(rho[:, 2], H, method=method, prior=small_prior, noise=1e-4)
+    np.testing.assert_allclose(s[:, 2], full, rtol=1e-7, atol=1e-9)
+
+
+def test_plain_wiener_matches_eq6_written_out(H, small_prior):
+    rho = H @ reflectance_set("nist-cqs")[0]
+    sigma2 = np.array([1e-3, 2e-3, 1e-3, 5e-4, 1e-3, 3e-3])
+    C = small_prior.correlation
+    expected = C @ H.T @ np.linalg.solve(H @ C @ H.T + np.diag(sigma2), rho)
+    s = rf.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2)
+    np.testing.assert_allclose(s, expected, rtol=1e-10)
+
+
+def test_count_divides_the_noise(H, small_prior):
+    rho = (reflectance_set("nist-cqs")[:2] @ H.T).T
+    sigma2 = np.full(6, 0.05)
+    count = np.array([[8.0, 3.0], [5.0, 1.0]])
+    s = rf.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2, count=count)
+    for p in range(2):
+        per_band = sigma2 / np.repeat(count[:, p], 3)
+        alone = rf.estimate_reflectance(rho[:, p], H, method="wiener", prior=small_prior, noise=per_band)
+        np.testing.assert_allclose(s[:, p], alone, rtol=1e-10)
+    # count 0 for a lamp is the fallback to the other lamp
+    s0 = rf.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2,
+                                 count=np.array([[8.0, 8.0], [0.0, 8.0]]))
+    alone = rf.estimate_reflectance(rho[:3, 0], H[:3], method="wiener", prior=small_prior, noise=sigma2[:3] / 8)
+    np.testing.assert_allclose(s0[:, 0], alone, rtol=1e-10)
+
+
+def test_bounded_methods_stay_in_0_1(H, small_prior):
+    rho = np.array([[3.0, 0.01, 2.0, 0.0, 4.0, 0.2]]).T * H.sum(axis=1)[:, None] / 3
+    for method in ("wiener-bounded", "centred-wiener-bounded", "adaptive-wiener-bounded"):
+        s = rf.estimate_reflectance(rho, H, method=method, prior=small_prior, noise=1e-4)
+        assert s.min() >= 0 and s.max() <= 1
+
+
+def test_registry_refuses_an_unknown_method_listing_the_valid_ones(H):
+    with pytest.raises(PaintscanError, match="unknown reflectance method 'wienner'.*wiener.*adaptive-wiener"):
+        rf.estimate_reflectance(np.ones(6), H, method="wienner", noise=0.0)
+
+
+def test_bad_noise_and_shapes_are_refused(H):
+    with pytest.raises(PaintscanError, match="noise"):
+        rf.estimate_reflectance(np.ones(6), H, noise=None)
+    with pytest.raises(PaintscanError, match="noise"):
+        rf.estimate_reflectance(np.ones(6), H, noise=-1.0)
+    with pytest.raises(PaintscanError, match="noise"):
+        rf.estimate_reflectance(np.ones(6), H, noise=np.ones(4))
+    with pytest.raises(PaintscanError, match="H must be"):
+        rf.estimate_reflectance(np.ones(5), H, noise=0.0)
+    with pytest.raises(TypeError):
+        rf.estimate_reflectance(np.ones(6), H, noise=0.0, sigma=3)
+
+
+# ------------------------------------------------------------------ priors
+
+def test_default_prior_never_contains_the_simulators_paints():
+    prior = default_prior()
+    assert "colorchecker" not in prior.name and set(DEFAULT_PRIOR_SETS) <= set(prior.name.split("+"))
+    for name in ("colorchecker", "colorchecker-ohta"):
+        paints = reflectance_set(name)
+        d = np.sqrt(((paints[:, None, :] - prior.samples[None]) ** 2).mean(-1)).min(axis=1)
+        assert np.all(d > 1e-3)
+
+
+def test_prior_moments_and_km_mixtures():
+    samples = np.array([np.full(N_WL, 0.2), np.full(N_WL, 0.6)])
+    prior = Prior(samples)
+    np.testing.assert_allclose(prior.correlation, np.full((N_WL, N_WL), (0.04 + 0.36) / 2))
+    np.testing.assert_allclose(prior.mean, 0.4)
+    np.testing.assert_allclose(prior.covariance, 0.04, atol=1e-12)
+    mixes = km_mixtures(samples, concentrations=(0.25, 0.75))
+    assert mixes.shape == (2, N_WL)
+    np.testing.assert_allclose(mixes[0], km_mix(0.2, 0.6, 0.25))
+    assert 0.2 < mixes[0, 0] < mixes[1, 0] < 0.6 or 0.2 < mixes[1, 0] < mixes[0, 0] < 0.6
+    with pytest.raises(PaintscanError, match="samples"):
+        Prior(np.ones((3, 10)))
+
+
+# ------------------------------------------------------------------ dask layer
+
+def scene(H, rows=13, cols=11, seed=3):
+    rng = np.random.default_rng(seed)
+    paints = reflectance_set("nist-cqs")
+    truth = paints[rng.integers(0, len(paints), rows * cols)].T.reshape(N_WL, rows, cols)
+    rho = np.einsum("bl,lyx->byx", H, truth)
+    tx, ty = rng.uniform(-0.3, 0.3, (2, rows, cols))
+    normal = np.stack([-tx, -ty, np.ones_like(tx)])
+    normal /= np.linalg.norm(normal, axis=0)
+    aligned, valid, light = stack_from_rho(rho, normal)
+    aligned *= 1 + 0.003 * rng.standard_normal(aligned.shape)
+    valid &= rng.uniform(size=valid.shape) > 0.1
+    valid[:, 1, 0, 0] = False  # lamp fallback at one pixel
+    valid[:, :, 1, 1] = False  # nothing at another
+    aligned[:, :, :, 1, 1] = np.nan
+    return truth, aligned, valid, normal, light
+
+
+@pytest.mark.parametrize("method", ["wiener", "adaptive-wiener-bounded"])
+def test_chunked_equals_unchunked_and_dims(H, small_prior, method):
+    truth, aligned, valid, normal, light = scene(H)
+    noise = rf.noise_variance(aligned, valid, normal, light, 45.0)
+    whole = rf.reflectance_kernel(aligned, valid, normal, light, H, method=method, prior=small_prior, noise=noise)
+    cube = da.from_array(aligned, chunks=(8, 2, 3, (5, 8), (4, 4, 3)))
+    valid_lazy = da.from_array(valid, chunks=(8, 2, 7, 6))  # other chunks: rechunked to the cube's
+    lazy = rf.reflectance(cube, valid_lazy, normal, light, H, method=method, prior=small_prior, noise=noise)
+    assert lazy.dtype == np.float32 and lazy.shape == (N_WL, 13, 11)
+    assert lazy.chunks == ((N_WL,), (5, 8), (4, 4, 3))
+    out = lazy.compute(scheduler="threads")
+    np.testing.assert_array_equal(out, whole)
+    assert np.all(np.isnan(out[:, 1, 1])) and np.isfinite(out[:, 0, 0]).all()
+    err = np.sqrt(np.mean((out - truth) ** 2, axis=0))
+    assert np.nanmean(err) < 0.06
+    again = rf.reflectance(cube, valid_lazy, normal, light, H, method=method, prior=small_prior, noise=noise)
+    assert again.name == lazy.name
+
+
+def test_dask_layer_measures_the_noise_when_not_given(H, small_prior):
+    _, aligned, valid, normal, light = scene(H)
+    cube = da.from_array(aligned, chunks=(8, 2, 3, 7, 6))
+    lazy = rf.reflectance(cube, valid, normal, light, H, method="wiener", prior=small_prior)
+    direct = rf.noise_variance_dask(cube, valid, normal, light, 45.0, max_blocks=100)
+    np.testing.assert_allclose(direct, rf.noise_variance(aligned, valid, normal, light, 45.0), rtol=0.3)
+    assert lazy.compute().shape == (N_WL, 13, 11)
+
+
+def test_dask_layer_refuses_split_stacks_and_unknown_methods(H):
+    _, aligned, valid, normal, light = scene(H)
+    with pytest.raises(PaintscanError, match="one chunk"):
+        rf.reflectance(da.from_array(aligned, chunks=(4, 2, 3, 7, 6)), valid, normal, light, H, noise=0.0)
+    with pytest.raises(PaintscanError, match="choose one of"):
+        rf.reflectance(aligned, valid, normal, light, H, noise=0.0, method="best")
+
+
+def test_rgb_preview_chunked_equals_kernel():
+    rng = np.random.default_rng(4)
+    refl = rng.uniform(0, 1, (N_WL, 9, 10)).astype(np.float32)
+    refl[:, 2, 3] = np.nan
+    lazy = rf.rgb_preview(da.from_array(refl, chunks=(N_WL, (4, 5), (6, 4))))
+    assert lazy.dtype == np.uint8 and lazy.shape == (9, 10, 3) and lazy.chunks == ((4, 5), (6, 4), (3,))
+    from paintscan_dask.colour_preview import srgb_preview_kernel
+
+    np.testing.assert_array_equal(lazy.compute(), srgb_preview_kernel(refl))
+    white = rf.rgb_preview(da.ones((N_WL, 2, 2), chunks=(N_WL, 1, 2))).compute()
+    assert np.all(white == 255)
+
+
+# ------------------------------------------------------------------ report helpers
+
+def test_spectro_point_errors_sample_discs_in_the_painting_frame():
+    pitch = 0.1
+    left, right = reflectance_set("nist-cqs")[:2]
+    refl = np.empty((N_WL, 40, 60))
+    refl[:, :, :30] = left[:, None, None]  # x < 3 mm
+    refl[:, :, 30:] = right[:, None, None]
+    refl[:, 30:, 45:] = np.nan  # an uncovered corner
+    xy = np.array([[1.0, 2.0], [4.5, 1.0], [5.5, 3.5], [100.0, 100.0]])  # (x_mm, y_mm)
+    measured = np.stack([left, right, right, right])
+    result = rf.spectro_point_errors(da.from_array(refl, chunks=(N_WL, 20, 20)), xy, measured,
+                                     pitch_mm=pitch, radius_mm=0.5)
+    np.testing.assert_allclose(result.rmse[:2], 0.0, atol=1e-12)
+    np.testing.assert_allclose(result.de2000[:2], 0.0, atol=1e-9)
+    assert np.isnan(result.rmse[2]) and np.isnan(result.rmse[3])  # uncovered, off the painting
+    assert result.mean_rmse == pytest.approx(0.0, abs=1e-12)
+    # a disc straddling the edge averages both paints
+    mixed = rf.sample_discs(refl, [[3.0, 1.0]], pitch_mm=pitch, radius_mm=0.5)[0]
+    assert np.all(mixed >= np.minimum(left, right) - 1e-12) and np.all(mixed <= np.maximum(left, right) + 1e-12)
+
+
+def test_plot_spectro_points_draws_a_panel_per_point():
+    s = reflectance_set("nist-cqs")[:7]
+    comparison = rf.SpectroComparison(np.zeros((7, 2)), s * 0.95, s, np.full(7, 0.01), np.full(7, 0.5))
+    fig = rf.plot_spectro_points(comparison, columns=4)
+    panels = [ax for ax in fig.axes if ax.axison]
+    assert len(panels) == 7 and len(fig.axes) == 8
+    assert len(panels[0].lines) == 2
+
+
+def test_noise_variance_with_lamps_of_different_coverage():
+    rng = np.random.default_rng(5)
+    rho = rng.uniform(1, 2, (6, 30, 30))
+    aligned, valid, light = stack_from_rho(rho)
+    aligned += 0.01 * rng.standard_normal(aligned.shape)
+    valid[:, 1, :20] = False  # the blue lamp covers a third of the tile
+    est = rf.noise_variance(aligned, valid, None, light)
+    np.testing.assert_allclose(np.sqrt(est), 0.01, rtol=0.1)
