@@ -23,7 +23,7 @@ import zarr
 from zarr.codecs import BloscCodec, ZstdCodec
 
 from paintscan_dask.scanset import load_scanset
-from paintscan_dask.tiffio import read_rows
+from paintscan_dask.tiffio import read_window
 
 CANDIDATES = {
     "blosc-zstd1-shuffle": [BloscCodec(cname="zstd", clevel=1, shuffle="shuffle")],
@@ -42,7 +42,7 @@ def load_window(scanset_path, window: int) -> np.ndarray:
     infos = list(scanset.scans.values())[:4]
     rows, cols = scanset.shape
     r0, c0 = max(0, (rows - window) // 2), max(0, (cols - window) // 2)
-    return np.stack([read_rows(info, r0, r0 + window)[:, :, c0:c0 + window] for info in infos])
+    return np.stack([read_window(info, (r0, r0 + window), (c0, c0 + window)) for info in infos])
 
 
 def measure(data: np.ndarray, compressors, chunk: int, folder: Path) -> tuple[float, float, float]:

@@ -33,8 +33,8 @@ CATALOG_ENV = "PAINTSCAN_CATALOG"
 
 
 def compressors():
-    """The codec of every array: blosc-zstd level 1 with bit shuffle (see docs/performance.md)."""
-    return [BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle")]
+    """The codec of every array: blosc-lz4 with bit shuffle, chosen by measurement (docs/performance.md)."""
+    return [BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle")]
 
 
 @contextmanager

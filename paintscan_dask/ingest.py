@@ -1,7 +1,8 @@
 """Stage ``ingest``: the TIFF scans of a scan set into the archive's ``raw`` and ``white_raw``.
 
-Scans are read one band of rows at a time (``tiffio.read_rows``), so peak
-memory depends on the scan's width and the chunk height, never on its length.
+Each task reads one window of at most ``chunk`` rows and ``TASK_COLUMNS``
+columns of one scan (``tiffio.read_window``) and writes the whole chunks it
+covers, so peak memory is a few windows whatever the size of the scans.
 """
 
 from __future__ import annotations
@@ -14,32 +15,39 @@ from . import archive as archive_io
 from .blockstore import store_blocks
 from .conventions import CHANNELS, WAVELENGTHS, pixel_centres_mm
 from .scanset import ScanSet
-from .tiffio import read_rows
+from .tiffio import read_window
 
 RAW_CHUNK = 1024
 """Rows and columns of one chunk of ``raw`` (see docs/performance.md for the choice)."""
 
+TASK_CHUNKS = 4
+"""Chunks along a row that one ingest task reads and writes (a window of 1024 x 4096 px is 24 MiB)."""
 
-def scan_cube(infos, leading_shape, row_chunk: int) -> da.Array:
+
+def _split(length: int, step: int) -> tuple[int, ...]:
+    return tuple(min(step, length - start) for start in range(0, length, step))
+
+
+def scan_cube(infos, leading_shape, chunk: int) -> da.Array:
     """A lazy uint16 cube ``(*leading_shape, 3, rows, cols)`` of the scans ``infos``.
 
     ``infos`` is a nested list (of shape ``leading_shape``) of ``ScanInfo``;
-    each dask block is one band of ``row_chunk`` rows of one scan, all columns.
+    each dask block is a window of ``chunk`` rows and ``TASK_CHUNKS * chunk``
+    columns of one scan: whole Zarr chunks of ``chunk`` x ``chunk``.
     """
     infos = np.asarray(infos, dtype=object).reshape(leading_shape)
     rows, cols = infos.flat[0].shape
-    row_chunks = tuple(min(row_chunk, rows - r) for r in range(0, rows, row_chunk))
-    chunks = tuple((1,) * n for n in leading_shape) + ((3,), row_chunks, (cols,))
+    chunks = tuple((1,) * n for n in leading_shape) + ((3,), _split(rows, chunk), _split(cols, TASK_CHUNKS * chunk))
 
     def read_block(block_info=None):
         location = block_info[None]["array-location"]
         index = tuple(start for start, _ in location[: len(leading_shape)])
-        band = read_rows(infos[index], *location[-2])
-        return band.reshape((1,) * len(leading_shape) + band.shape)
+        window = read_window(infos[index], location[-2], location[-1])
+        return window.reshape((1,) * len(leading_shape) + window.shape)
 
     return da.map_blocks(read_block, dtype=np.uint16, chunks=chunks,
                          meta=np.empty((0,) * (len(leading_shape) + 3), dtype=np.uint16),
-                         name=f"read-scans-{da.core.tokenize([str(i.path) for i in infos.flat], row_chunk)}")
+                         name=f"read-scans-{da.core.tokenize([str(i.path) for i in infos.flat], chunk)}")
 
 
 def _scan_infos(scanset: ScanSet):

@@ -3,8 +3,8 @@
 Scanners and other tools write TIFFs in many layouts: tiled or in strips,
 uncompressed or compressed (deflate, LZW, ...), classic or BigTIFF, samples
 interleaved or in planes. ``inspect_scan`` checks a file against the scan-set
-contract without reading its pixels; ``read_rows`` returns a band of rows and
-never decodes more of the file than the strips or tiles that band touches.
+contract without reading its pixels; ``read_window`` returns a window of pixels
+and never decodes more of the file than the strips or tiles it touches.
 """
 
 from __future__ import annotations
@@ -98,32 +98,32 @@ def _dpi(page) -> float | None:
     return per_unit if unit.value == 2 else per_unit * 2.54
 
 
-def read_rows(info: ScanInfo, start: int, stop: int) -> np.ndarray:
-    """Rows ``start:stop`` of a scan as ``(3, stop - start, cols)`` uint16."""
+def read_window(info: ScanInfo, rows: tuple[int, int], cols: tuple[int, int]) -> np.ndarray:
+    """Pixels ``rows[0]:rows[1]``, ``cols[0]:cols[1]`` of a scan as ``(3, h, w)`` uint16.
+
+    Only the strips or tiles that the window touches are decoded, and only the
+    window is kept, so memory follows the window, not the scan.
+    """
+    (r0, r1), (c0, c1) = rows, cols
     if info.contiguous_offset is not None:
-        return _read_contiguous(info, start, stop)
+        return _read_contiguous(info, r0, r1, c0, c1)
     store = tifffile.imread(info.path, aszarr=True)
     try:
         import zarr
 
-        band = zarr.open_array(store, mode="r")[(slice(None),) * info.planar + (slice(start, stop),)]
+        window = zarr.open_array(store, mode="r")[(slice(None),) * info.planar + (slice(r0, r1), slice(c0, c1))]
     finally:
         store.close()
-    band = np.asarray(band, dtype=np.uint16)
-    return band if info.planar else np.moveaxis(band, -1, 0)
+    window = np.asarray(window, dtype=np.uint16)
+    return window if info.planar else np.ascontiguousarray(np.moveaxis(window, -1, 0))
 
 
-def _read_contiguous(info: ScanInfo, start: int, stop: int) -> np.ndarray:
-    dtype = np.dtype(info.byteorder + "u2")
-    n = stop - start
-    with open(info.path, "rb") as f:
-        if info.planar:
-            plane = info.rows * info.cols * 2
-            out = np.empty((3, n, info.cols), dtype=np.uint16)
-            for s in range(3):
-                f.seek(info.contiguous_offset + s * plane + start * info.cols * 2)
-                out[s] = np.fromfile(f, dtype=dtype, count=n * info.cols).reshape(n, info.cols)
-            return out
-        f.seek(info.contiguous_offset + start * info.cols * 6)
-        band = np.fromfile(f, dtype=dtype, count=n * info.cols * 3).reshape(n, info.cols, 3)
-    return np.ascontiguousarray(np.moveaxis(band, -1, 0), dtype=np.uint16)
+def _read_contiguous(info: ScanInfo, r0: int, r1: int, c0: int, c1: int) -> np.ndarray:
+    shape = (3, info.rows, info.cols) if info.planar else (info.rows, info.cols, 3)
+    pixels = np.memmap(info.path, dtype=np.dtype(info.byteorder + "u2"), mode="r",
+                       offset=info.contiguous_offset, shape=shape)
+    try:
+        window = pixels[:, r0:r1, c0:c1] if info.planar else np.moveaxis(pixels[r0:r1, c0:c1], -1, 0)
+        return np.array(window, dtype=np.uint16)  # a copy: the mapping is released below
+    finally:
+        del pixels

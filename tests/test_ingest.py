@@ -36,12 +36,14 @@ def test_raw_equals_tiff_pixels(tmp_path, layout):
     _assert_raw_equals(xr.open_zarr(archive), pixels)
 
 
-def test_small_chunks_cover_ragged_edges(tmp_path):
-    root, pixels = make_scanset(tmp_path / "scanset", shape=(130, 97), layout="tiled", seed=4)
-    workflow = load_workflow(overrides=["ingest.chunk=48"])
+@pytest.mark.parametrize("layout", ["strips", "planar", "tiled", "lzw"])
+def test_windows_of_small_chunks_cover_ragged_edges(tmp_path, layout):
+    # chunk 16: tasks read windows of 16 x 64 px, so 97 columns take two windows, the last one ragged
+    root, pixels = make_scanset(tmp_path / "scanset", shape=(130, 97), layout=layout, seed=4)
+    workflow = load_workflow(overrides=["ingest.chunk=16"])
     archive = run(root, tmp_path / "a.zarr", workflow=workflow)
     ds = xr.open_zarr(archive)
-    assert ds.raw.encoding["chunks"] == (1, 1, 3, 48, 48)
+    assert ds.raw.encoding["chunks"] == (1, 1, 3, 16, 16)
     _assert_raw_equals(ds, pixels)
 
 
