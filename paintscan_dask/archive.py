@@ -39,9 +39,11 @@ def compressors():
 
 @contextmanager
 def _quiet():
-    """Silence zarr's note that consolidated metadata is not yet in the v3 spec."""
+    """Silence zarr's notes that consolidated metadata is not yet in the v3 spec and that
+    the lock file is no Zarr node (both harmless)."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*[Cc]onsolidated metadata.*")
+        warnings.filterwarnings("ignore", message=f".*{LOCK_FILE} is not recognized.*")
         yield
 
 
@@ -57,7 +59,8 @@ def declare(archive, template: xr.Dataset, chunks: dict[str, tuple]) -> None:
     exists = (archive / "zarr.json").is_file()
     if exists:
         group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
-        existing = {name: group[name].shape for name in group.array_keys()}
+        with _quiet():
+            existing = {name: group[name].shape for name in group.array_keys()}
         keep = [n for n, v in template.data_vars.items() if existing.get(n) == v.shape]
         template = template.drop_vars(keep + [c for c in template.coords if c in existing])
         if not template.data_vars:

@@ -1,0 +1,43 @@
+"""The command line, end to end."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import tifffile
+
+from paintscan_dask import open_archive
+
+COMMANDS = ["simulate", "ingest", "run", "demo"]
+
+
+def paintscan(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "paintscan_dask.cli", *args], capture_output=True, text=True,
+                          cwd=cwd)
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_command_has_help(command):
+    result = paintscan(command, "--help")
+    assert result.returncode == 0 and "usage: paintscan " + command in result.stdout
+
+
+def test_demo_writes_a_complete_archive_and_says_where(tmp_path):
+    result = paintscan("demo", str(tmp_path / "demo"), "--size", "256")
+    assert result.returncode == 0, result.stderr
+    archive = tmp_path / "demo" / "archive.zarr"
+    assert str(archive) in result.stderr
+    assert "Warning" not in result.stderr
+    ds = open_archive(archive)
+    scan = tifffile.imread(tmp_path / "demo" / "scanset" / "scans" / "d135_white.tif")
+    np.testing.assert_array_equal(ds.raw.sel(direction=135, lamp="white").transpose("row", "col", "channel"), scan)
+
+
+def test_unknown_workflow_parameter_is_one_line(tmp_path):
+    result = paintscan("run", str(tmp_path), "-o", str(tmp_path / "a.zarr"), "--set", "ingest.chunks=5")
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [result.stderr.strip()]
+    assert "has no parameter(s) chunks" in result.stderr
