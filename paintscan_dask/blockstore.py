@@ -57,13 +57,33 @@ def check_alignment(chunks, target: zarr.Array) -> None:
                              f"Zarr chunks of {zchunk} in an array of {length}")
 
 
-def _write_block(block, *, archive: str, variable: str, block_info=None):
+def _write_block(block, *, archive: str, parts: tuple, marker: str, block_info=None):
     info = block_info[0]
     region = tuple(slice(a, b) for a, b in info["array-location"])
-    zarr.open_array(archive, path=variable, mode="r+")[region] = block
-    marker = zarr.open_array(archive, path=_marker_path(variable), mode="r+")
-    marker[tuple(slice(i, i + 1) for i in info["chunk-location"])] = True
+    for variable, index in parts:
+        zarr.open_array(archive, path=variable, mode="r+")[_part_region(region, index)] = block[index]
+    done = zarr.open_array(archive, path=_marker_path(marker), mode="r+")
+    done[tuple(slice(i, i + 1) for i in info["chunk-location"])] = True
     return np.ones((1,) * block.ndim, dtype=bool)
+
+
+def _part_region(region: tuple, index) -> tuple:
+    """The target region of part ``index`` along axis 0 of a block at ``region``."""
+    if index == slice(None):
+        return region
+    if isinstance(index, int):
+        return region[1:]
+    return (slice(None),) + region[1:]  # axis 0 lies whole in the block
+
+
+def _part_layout(source: da.Array, index) -> tuple[tuple, tuple]:
+    """Shape and chunks of part ``index`` along axis 0 of ``source``."""
+    if index == slice(None):
+        return tuple(source.shape), source.chunks
+    if isinstance(index, int):
+        return tuple(source.shape[1:]), source.chunks[1:]
+    n = len(range(*index.indices(source.shape[0])))
+    return (n,) + tuple(source.shape[1:]), ((n,),) + source.chunks[1:]
 
 
 def store_blocks(source: da.Array, archive, name: str, *, progress=None) -> int:
@@ -83,14 +103,29 @@ def store_blocks(source: da.Array, archive, name: str, *, progress=None) -> int:
     int
         How many blocks were computed (0 when all were finished already).
     """
+    return store_parts(source, archive, {name: slice(None)}, progress=progress)
+
+
+def store_parts(source: da.Array, archive, parts: dict, *, progress=None) -> int:
+    """Like ``store_blocks``, writing parts of each block along axis 0 to several variables.
+
+    ``parts`` maps a variable to an index along axis 0 of ``source``: ``slice(None)``
+    (the whole block), a slice, or an int (that axis dropped). One computation
+    of a block feeds every part, e.g. ``{"normal": slice(0, 3), "albedo": 3}``.
+    """
     archive = str(Path(archive).resolve())  # workers of a cluster may start elsewhere
-    target = zarr.open_array(archive, path=name, mode="r")
-    if tuple(source.shape) != tuple(target.shape):
-        raise ValueError(f"{name}: source shape {source.shape} differs from the archive's {target.shape}")
-    check_alignment(source.chunks, target)
-    done = finished_blocks(archive, name, source.numblocks)
-    written = da.map_blocks(_write_block, source, archive=archive, variable=name, dtype=bool,
-                            chunks=tuple((1,) * n for n in source.numblocks),
+    if len(parts) > 1 and (source.numblocks[0] != 1 or slice(None) in parts.values()):
+        raise ValueError("several parts need a source kept in one chunk along axis 0, each part a piece of it")
+    for variable, index in parts.items():
+        target = zarr.open_array(archive, path=variable, mode="r")
+        shape, chunks = _part_layout(source, index)
+        if shape != tuple(target.shape):
+            raise ValueError(f"{variable}: source shape {shape} differs from the archive's {target.shape}")
+        check_alignment(chunks, target)
+    marker = "+".join(parts)
+    done = finished_blocks(archive, marker, source.numblocks)
+    written = da.map_blocks(_write_block, source, archive=archive, parts=tuple(parts.items()), marker=marker,
+                            dtype=bool, chunks=tuple((1,) * n for n in source.numblocks),
                             meta=np.empty((0,) * source.ndim, dtype=bool))
     tasks = written.to_delayed()
     todo = [tasks[index] for index in zip(*np.nonzero(~done))]

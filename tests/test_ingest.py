@@ -180,3 +180,23 @@ def test_open_archive_by_catalog_name(tmp_path, monkeypatch):
     _assert_raw_equals(open_archive("mine"), pixels)
     with pytest.raises(ArchiveError, match="no entry named 'other'"):
         open_archive("other")
+
+
+def test_store_parts_writes_pieces_of_each_block_once(tmp_path):
+    import dask.array as da
+    import zarr
+
+    from paintscan_dask.blockstore import store_parts
+
+    archive = tmp_path / "parts.zarr"
+    zarr.open_group(str(archive), mode="w")
+    zarr.create_array(str(archive), name="vector", shape=(3, 50, 40), chunks=(3, 16, 16), dtype="f4")
+    zarr.create_array(str(archive), name="scalar", shape=(50, 40), chunks=(16, 16), dtype="f4")
+    values = np.random.default_rng(0).random((4, 50, 40)).astype("f4")
+    source = da.from_array(values, chunks=(4, 16, 32))
+    assert store_parts(source, archive, {"vector": slice(0, 3), "scalar": 3}) == 4 * 2
+    np.testing.assert_array_equal(zarr.open_array(str(archive), path="vector")[...], values[:3])
+    np.testing.assert_array_equal(zarr.open_array(str(archive), path="scalar")[...], values[3])
+    assert store_parts(source, archive, {"vector": slice(0, 3), "scalar": 3}) == 0
+    with pytest.raises(ValueError, match="do not align"):
+        store_parts(da.from_array(values, chunks=(4, 10, 40)), archive, {"vector": slice(0, 3), "scalar": 3})
