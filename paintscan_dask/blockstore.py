@@ -57,13 +57,14 @@ def check_alignment(chunks, target: zarr.Array) -> None:
                              f"Zarr chunks of {zchunk} in an array of {length}")
 
 
-def _write_block(block, *, archive: str, parts: tuple, marker: str, block_info=None):
+def _write_block(block, *, archive: str, parts: tuple, block_info=None):
     info = block_info[0]
     region = tuple(slice(a, b) for a, b in info["array-location"])
     for variable, index in parts:
         zarr.open_array(archive, path=variable, mode="r+")[_part_region(region, index)] = block[index]
-    done = zarr.open_array(archive, path=_marker_path(marker), mode="r+")
-    done[tuple(slice(i, i + 1) for i in info["chunk-location"])] = True
+    for variable, _ in parts:  # only once every part is written
+        done = zarr.open_array(archive, path=_marker_path(variable), mode="r+")
+        done[tuple(slice(i, i + 1) for i in info["chunk-location"])] = True
     return np.ones((1,) * block.ndim, dtype=bool)
 
 
@@ -122,10 +123,8 @@ def store_parts(source: da.Array, archive, parts: dict, *, progress=None) -> int
         if shape != tuple(target.shape):
             raise ValueError(f"{variable}: source shape {shape} differs from the archive's {target.shape}")
         check_alignment(chunks, target)
-    marker = "+".join(parts)
-    done = finished_blocks(archive, marker, source.numblocks)
-    written = da.map_blocks(_write_block, source, archive=archive, parts=tuple(parts.items()), marker=marker,
-                            dtype=bool, chunks=tuple((1,) * n for n in source.numblocks),
+    done = np.logical_and.reduce([finished_blocks(archive, variable, source.numblocks) for variable in parts])
+    written = da.map_blocks(_write_block, source, archive=archive, parts=tuple(parts.items()), dtype=bool, chunks=tuple((1,) * n for n in source.numblocks),
                             meta=np.empty((0,) * source.ndim, dtype=bool))
     tasks = written.to_delayed()
     todo = [tasks[index] for index in zip(*np.nonzero(~done))]

@@ -35,13 +35,12 @@ def _simulate(args) -> None:
     log.info("simulated scan set written to %s in %.1f s", out, time.perf_counter() - start)
 
 
-def _run(args, stages=None) -> None:
+def _run(args, workflow_name=None) -> None:
     from .pipeline import load_workflow, run, scheduler
 
-    workflow = load_workflow(args.workflow, args.set)
+    workflow = load_workflow(workflow_name or args.workflow, args.set)
     with scheduler(args.cluster, args.scheduler) as client:
-        archive = run(args.scanset, args.output, workflow=workflow, stages=stages,
-                      progress=None if client else _progress_factory())
+        archive = run(args.scanset, args.output, workflow=workflow, progress=None if client else _progress_factory())
     log.info("archive written to %s", archive)
 
 
@@ -78,19 +77,20 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--paints", default="colorchecker", help="measured reflectance set the paints come from")
     sim.set_defaults(func=_simulate)
 
-    for name, stages, text in (("ingest", ["ingest"], "ingest the scans of a scan set into an archive"),
-                               ("run", None, "run every stage of the method on a scan set")):
+    for name, workflow, text in (("ingest", "ingest", "ingest the scans of a scan set into an archive"),
+                                 ("run", None, "run every stage of the method on a scan set")):
         sub = commands.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".")
         sub.add_argument("scanset", help="scan-set folder (holding scanset.yaml)")
         sub.add_argument("-o", "--output", required=True, help="archive to write (a Zarr store; resumed if it exists)")
-        sub.add_argument("--workflow", help="workflow file, or the name of a shipped one (default: archive)")
+        if workflow is None:
+            sub.add_argument("--workflow", help="workflow file, or the name of a shipped one (default: archive)")
         sub.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE",
                          help="override a workflow parameter (repeatable)")
         where = sub.add_mutually_exclusive_group()
         where.add_argument("--cluster", choices=["local"],
                            help="start a dask.distributed LocalCluster of process workers (prints the dashboard URL)")
         where.add_argument("--scheduler", metavar="ADDRESS", help="join an existing dask.distributed scheduler")
-        sub.set_defaults(func=lambda args, stages=stages: _run(args, stages))
+        sub.set_defaults(func=lambda args, workflow=workflow: _run(args, workflow))
 
     demo = commands.add_parser("demo", help="simulate a small painting and run everything on it",
                                description="Simulate a small painting and run every stage on it.")

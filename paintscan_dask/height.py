@@ -662,3 +662,30 @@ def synthetic_relief(shape, *, pitch_mm: float, seed: int = 0, n_strokes: int = 
         ridge = 1.0 - 0.3 * (0.5 - 0.5 * np.cos(np.pi * ridges * v / width))
         z[r0:r1, c0:c1] += amp * body * ridge
     return z
+
+
+
+def height_stage(scanset, archive, *, progress=None, overlap: int = DEFAULT_OVERLAP,
+                 laser_fusion: str = "residual", cutoff_factor: float = 2.0, smoothing: float = 0.0,
+                 max_slope_deg: float = DEFAULT_MAX_SLOPE_DEG) -> None:
+    """Stage ``height``: ``height`` (y, x) um, integrated from ``normal`` and fused with the laser points."""
+    import xarray as xr
+    import zarr
+
+    from . import archive as archive_io
+    from .blockstore import store_blocks
+    from .observations import stored
+
+    group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
+    normal = stored(group, "normal")
+    laser = None
+    if "laser_height" in group:
+        laser = np.column_stack([group[k][...] for k in ("laser_x", "laser_y", "laser_height")])
+    height, info = height_dask(normal, pitch_mm=float(group.attrs["pixel_pitch_mm"]), laser=laser,
+                               overlap=overlap, laser_fusion=laser_fusion, cutoff_factor=cutoff_factor,
+                               smoothing=smoothing, max_slope_deg=max_slope_deg, return_info=True)
+    attrs = {"units": "um", "long_name": "surface height toward the sensor",
+             **{k: v for k, v in info.items() if isinstance(v, (int, float, str))}}
+    template = xr.Dataset({"height": (("y", "x"), height, attrs)})
+    archive_io.declare(archive, template, {"height": height.chunksize})
+    store_blocks(height, archive, "height", progress=progress)

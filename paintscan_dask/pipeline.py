@@ -25,13 +25,27 @@ import yaml
 
 from . import archive as archive_io
 from .errors import ArchiveError, PaintscanError
+from .height import height_stage
 from .ingest import ingest
+from .normals import normals_stage
+from .reflectance import reflectance_stage
+from .register import register
 from .scanset import SCANSET_FILE, ScanSet, load_scanset
+from .select import select
+from .warp import warp
 
 log = logging.getLogger("paintscan")
 
 
-STAGES = {"ingest": ingest}
+STAGES = {
+    "ingest": ingest,
+    "register": register,
+    "warp": warp,
+    "select": select,
+    "normals": normals_stage,
+    "reflectance": reflectance_stage,
+    "height": height_stage,
+}
 """Every stage by name; a workflow picks and orders them."""
 
 DEFAULT_WORKFLOW = "archive"
@@ -219,7 +233,7 @@ def run(scanset_path, archive, *, workflow: Workflow | None = None, stages=None,
     archive = Path(archive)
     with archive_io.locked(archive):
         _prepare(scanset, archive)
-        archive_io.update_attrs(archive, workflow=workflow.name)
+        archive_io.update_attrs(archive, workflow=workflow.name, paintscan_status=archive_io.STATUS_INCOMPLETE)
         for stage in selected:
             params = workflow.stages[stage]
             record = archive_io.read_attrs(archive)["paintscan_stages"].get(stage, {})

@@ -754,3 +754,44 @@ def plot_spectro_points(comparison: SpectroComparison, *, columns=5, title=None)
     fig.suptitle(title or f"{n} spectro points: mean RMSE {comparison.mean_rmse:.4f}, "
                           f"mean $\\Delta E_{{00}}$ {comparison.mean_de2000:.2f}", fontsize=9)
     return fig
+
+
+def reflectance_stage(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, noise=None,
+                      min_shading: float = MIN_SHADING) -> None:
+    """Stage ``reflectance``: ``reflectance`` (wavelength, y, x) and its sRGB preview ``rgb`` (y, x, rgb).
+
+    The prior is the scan set's ``reflectance_prior`` when it has one, else ``priors.default_prior()``.
+    """
+    import xarray as xr
+    import zarr
+
+    from . import archive as archive_io
+    from .blockstore import store_blocks
+    from .observations import observations, stored
+    from .priors import Prior
+
+    check_method(method)
+    obs = observations(archive)
+    group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
+    normal = stored(group, "normal").rechunk({1: obs.aligned.chunks[3], 2: obs.aligned.chunks[4]})
+    prior = (Prior(np.asarray(group["prior_reflectance"][...]), name="scan set reflectance_prior")
+             if "prior_reflectance" in group else None)
+    prior = as_prior(prior)
+    if noise is None:
+        noise = noise_variance_dask(obs.aligned, obs.valid, normal, obs.light, obs.incidence_deg,
+                                    min_shading=min_shading)
+    estimate = reflectance(obs.aligned, obs.valid, normal, obs.light, obs.H, incidence_deg=obs.incidence_deg,
+                           method=method, prior=prior, noise=noise, min_shading=min_shading)
+    template = xr.Dataset({"reflectance": (("wavelength", "y", "x"), estimate,
+                                           reflectance_attrs(method, prior, noise))})
+    archive_io.declare(archive, template, {"reflectance": estimate.chunksize})
+    store_blocks(estimate, archive, "reflectance", progress=progress)
+
+    preview = rgb_preview(stored(zarr.open_group(str(archive), mode="r", use_consolidated=False), "reflectance"))
+    template = xr.Dataset(
+        {"rgb": (("y", "x", "rgb_channel"), preview,
+                 {"units": "1", "long_name": "sRGB preview under D65 (CIE 1931 2 degree), 8-bit"})},
+        coords={"rgb_channel": ("rgb_channel", np.array(CHANNELS, dtype=object), {"long_name": "sRGB channel"})},
+    )
+    archive_io.declare(archive, template, {"rgb": preview.chunksize})
+    store_blocks(preview, archive, "rgb", progress=progress)

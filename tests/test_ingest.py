@@ -19,6 +19,8 @@ from paintscan_dask import open_archive
 from paintscan_dask.errors import ArchiveError
 from paintscan_dask.pipeline import load_workflow, run
 
+INGEST = load_workflow("ingest")
+
 from conftest import DIRECTIONS, LAMPS, TIFF_LAYOUTS, make_scanset
 
 
@@ -32,7 +34,7 @@ def _assert_raw_equals(ds, pixels):
 @pytest.mark.parametrize("layout", list(TIFF_LAYOUTS))
 def test_raw_equals_tiff_pixels(tmp_path, layout):
     root, pixels = make_scanset(tmp_path / "scanset", layout=layout, seed=3)
-    archive = run(root, tmp_path / "a.zarr", stages=["ingest"])
+    archive = run(root, tmp_path / "a.zarr", workflow=INGEST)
     _assert_raw_equals(xr.open_zarr(archive), pixels)
 
 
@@ -40,7 +42,7 @@ def test_raw_equals_tiff_pixels(tmp_path, layout):
 def test_windows_of_small_chunks_cover_ragged_edges(tmp_path, layout):
     # chunk 16: tasks read windows of 16 x 64 px, so 97 columns take two windows, the last one ragged
     root, pixels = make_scanset(tmp_path / "scanset", shape=(130, 97), layout=layout, seed=4)
-    workflow = load_workflow(overrides=["ingest.chunk=16"])
+    workflow = load_workflow("ingest", overrides=["ingest.chunk=16"])
     archive = run(root, tmp_path / "a.zarr", workflow=workflow)
     ds = xr.open_zarr(archive)
     assert ds.raw.encoding["chunks"] == (1, 1, 3, 16, 16)
@@ -69,7 +71,7 @@ PLAIN_READER = textwrap.dedent("""
 
 def test_plain_xarray_sees_the_contract(tmp_path):
     root, pixels = make_scanset(tmp_path / "scanset", seed=5)
-    archive = run(root, tmp_path / "a.zarr")
+    archive = run(root, tmp_path / "a.zarr", workflow=INGEST)
     result = subprocess.run([sys.executable, "-c", PLAIN_READER, str(archive)], capture_output=True, text=True,
                             check=True, cwd=tmp_path)
     seen = json.loads(result.stdout)
@@ -92,7 +94,7 @@ def test_plain_xarray_sees_the_contract(tmp_path):
 
 def test_white_per_direction(tmp_path):
     root, _ = make_scanset(tmp_path / "scanset", white_per_direction=True)
-    ds = xr.open_zarr(run(root, tmp_path / "a.zarr"))
+    ds = xr.open_zarr(run(root, tmp_path / "a.zarr", workflow=INGEST))
     assert ds.white_raw.dims == ("direction", "lamp", "channel", "row", "col")
 
 
@@ -108,7 +110,7 @@ def large_scanset(tmp_path_factory):
 
 
 def _start_run(root, archive):
-    command = [sys.executable, "-m", "paintscan_dask.cli", "-q", "run", str(root), "-o", str(archive)]
+    command = [sys.executable, "-m", "paintscan_dask.cli", "-q", "ingest", str(root), "-o", str(archive)]
     process = subprocess.Popen(command, env={**os.environ, "DASK_NUM_WORKERS": "1"})
     deadline = time.monotonic() + 60
     while not _markers(archive) and process.poll() is None and time.monotonic() < deadline:
@@ -122,7 +124,7 @@ def test_a_run_in_progress_refuses_a_second_one(tmp_path, large_scanset):
     _, first = _start_run(root, archive)
     assert first.poll() is None, "the first run should still be writing"
     with pytest.raises(ArchiveError, match="another paintscan run"):
-        run(root, archive)
+        run(root, archive, workflow=INGEST)
     first.kill()
     first.wait()
 
@@ -150,31 +152,31 @@ def test_second_run_on_a_locked_archive_is_refused(tmp_path):
     archive = tmp_path / "a.zarr"
     with archive_io.locked(archive):
         with pytest.raises(ArchiveError, match="another paintscan run"):
-            run(root, archive)
-    run(root, archive)  # the lock is gone with its holder
+            run(root, archive, workflow=INGEST)
+    run(root, archive, workflow=INGEST)  # the lock is gone with its holder
 
 
 def test_archive_of_another_scanset_is_refused(tmp_path):
     first, _ = make_scanset(tmp_path / "one", seed=1)
     second, _ = make_scanset(tmp_path / "two", seed=2, shape=(120, 120))
-    archive = run(first, tmp_path / "a.zarr")
+    archive = run(first, tmp_path / "a.zarr", workflow=INGEST)
     with pytest.raises(ArchiveError, match="another scan set"):
-        run(second, archive)
+        run(second, archive, workflow=INGEST)
 
 
 def test_rerun_of_a_finished_archive_skips_everything(tmp_path, caplog):
     root, _ = make_scanset(tmp_path / "scanset")
-    archive = run(root, tmp_path / "a.zarr")
+    archive = run(root, tmp_path / "a.zarr", workflow=INGEST)
     stamp = archive_io.read_attrs(archive)["paintscan_stages"]["ingest"]["finished"]
     with caplog.at_level("INFO", logger="paintscan"):
-        run(root, archive)
+        run(root, archive, workflow=INGEST)
     assert "ingest: finished earlier, skipped" in caplog.text
     assert archive_io.read_attrs(archive)["paintscan_stages"]["ingest"]["finished"] == stamp
 
 
 def test_open_archive_by_catalog_name(tmp_path, monkeypatch):
     root, pixels = make_scanset(tmp_path / "scanset")
-    run(root, tmp_path / "store" / "a.zarr")
+    run(root, tmp_path / "store" / "a.zarr", workflow=INGEST)
     (tmp_path / "catalog.yaml").write_text("mine:\n  scanset: scanset\n  archive: store/a.zarr\n")
     monkeypatch.chdir(tmp_path)
     _assert_raw_equals(open_archive("mine"), pixels)

@@ -11,6 +11,8 @@ import xarray as xr
 from paintscan_dask.errors import ArchiveError, PaintscanError
 from paintscan_dask.pipeline import load_workflow, run, scheduler, stage_parameters
 
+INGEST = load_workflow("ingest")
+
 from conftest import make_scanset
 
 
@@ -29,7 +31,7 @@ def test_default_workflow_lists_stages_with_valid_parameters():
 ])
 def test_bad_overrides_are_refused(overrides, message):
     with pytest.raises(PaintscanError, match=message.replace("(", r"\(").replace(")", r"\)")):
-        load_workflow(overrides=overrides)
+        load_workflow("ingest", overrides=overrides)
 
 
 def test_workflow_file_with_unknown_stage_is_refused(tmp_path):
@@ -43,18 +45,18 @@ def test_workflow_file_with_unknown_stage_is_refused(tmp_path):
 
 def test_changed_parameters_on_an_existing_archive_are_refused(tmp_path):
     root, _ = make_scanset(tmp_path / "scanset")
-    archive = run(root, tmp_path / "a.zarr", workflow=load_workflow(overrides=["ingest.chunk=64"]))
+    archive = run(root, tmp_path / "a.zarr", workflow=load_workflow("ingest", overrides=["ingest.chunk=64"]))
     with pytest.raises(ArchiveError, match="ran earlier with parameters"):
-        run(root, archive, workflow=load_workflow(overrides=["ingest.chunk=32"]))
+        run(root, archive, workflow=load_workflow("ingest", overrides=["ingest.chunk=32"]))
 
 
 def test_process_workers_give_the_threaded_result_and_serve_the_dashboard(tmp_path):
     root, _ = make_scanset(tmp_path / "scanset", shape=(300, 260), seed=9)
-    threaded = run(root, tmp_path / "threads.zarr", workflow=load_workflow(overrides=["ingest.chunk=128"]))
+    threaded = run(root, tmp_path / "threads.zarr", workflow=load_workflow("ingest", overrides=["ingest.chunk=128"]))
     with scheduler("local") as client:
         assert client is not None and len(client.scheduler_info()["workers"]) >= 1
         assert all(w["nthreads"] == 1 for w in client.scheduler_info()["workers"].values())
-        distributed = run(root, tmp_path / "procs.zarr", workflow=load_workflow(overrides=["ingest.chunk=128"]))
+        distributed = run(root, tmp_path / "procs.zarr", workflow=load_workflow("ingest", overrides=["ingest.chunk=128"]))
         assert client.dashboard_link.startswith("http://127.0.0.1:")
         with urllib.request.urlopen(client.dashboard_link.replace("/status", "/health"), timeout=10) as answer:
             assert answer.status == 200

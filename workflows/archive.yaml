@@ -5,3 +5,9 @@ description: every stage of the method at full resolution
 stages:
   ingest:
     chunk: 1024        # rows and columns of a chunk of raw (docs/performance.md)
+  register: {}
+  warp: {}             # stores aligned, so that select, normals and reflectance do not warp again
+  select: {}
+  normals: {}
+  reflectance: {}
+  height: {}
