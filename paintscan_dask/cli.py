@@ -46,6 +46,7 @@ def _run(args, workflow_name=None) -> None:
 
 def _demo(args) -> None:
     from .pipeline import run, scheduler
+    from .report import write_report
     from .simulate import simulate_scanset
 
     folder = Path(args.dir)
@@ -55,7 +56,15 @@ def _demo(args) -> None:
         simulate_scanset(scanset, size=args.size, seed=DEMO_SEED)
     with scheduler():
         archive = run(scanset, folder / "archive.zarr", progress=_progress_factory())
+    report = write_report(archive, folder / "report.html")
     log.info("demo archive written to %s; open it with xarray.open_zarr(%r)", archive, str(archive))
+    log.info("report written to %s", report)
+
+
+def _report(args) -> None:
+    from .report import write_report
+
+    log.info("report written to %s", write_report(args.archive, args.output, truth=args.truth))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,6 +100,13 @@ def build_parser() -> argparse.ArgumentParser:
                            help="start a dask.distributed LocalCluster of process workers (prints the dashboard URL)")
         where.add_argument("--scheduler", metavar="ADDRESS", help="join an existing dask.distributed scheduler")
         sub.set_defaults(func=lambda args, workflow=workflow: _run(args, workflow))
+
+    report = commands.add_parser("report", help="an HTML report of an archive (Table 1, Fig. 8-10)",
+                                 description="Write an HTML report of an archive: accuracy and figures.")
+    report.add_argument("archive", help="archive (path or catalog name)")
+    report.add_argument("-o", "--output", default="report.html", help="HTML file to write (default: report.html)")
+    report.add_argument("--truth", help="ground truth (default: the scan set's truth.zarr, if any)")
+    report.set_defaults(func=_report)
 
     demo = commands.add_parser("demo", help="simulate a small painting and run everything on it",
                                description="Simulate a small painting and run every stage on it.")

@@ -105,7 +105,8 @@ def calibration_variables(scanset: ScanSet) -> xr.Dataset:
         variables["spectro_x"] = (("spectro_point",), xy[:, 0], {"units": "mm", "long_name": "spectro point x"})
         variables["spectro_y"] = (("spectro_point",), xy[:, 1], {"units": "mm", "long_name": "spectro point y"})
         variables["spectro_reflectance"] = (("spectro_point", "wavelength"), scanset.spectro,
-                                            {"units": "1", "long_name": "measured reflectance factor"})
+                                            {"units": "1", "long_name": "measured reflectance factor",
+                                             "spot_radius_mm": scanset.spectro_radius_mm})
     if scanset.prior is not None:
         variables["prior_reflectance"] = (("prior_sample", "wavelength"), scanset.prior,
                                           {"units": "1", "long_name": "reflectance prior of the scan set"})

@@ -24,7 +24,8 @@ MM_PER_INCH = 25.4
 
 _REQUIRED = ("painting", "directions_deg", "lamps", "scans", "white", "white_reflectance", "responses")
 _OPTIONAL = ("pixel_pitch_mm", "dpi", "reference_direction", "reflectance_prior", "laser_heights",
-             "spectro_points", "truth")
+             "spectro_points", "spectro_radius_mm", "truth")
+DEFAULT_SPECTRO_RADIUS_MM = 0.5
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,7 @@ class ScanSet:
     laser: np.ndarray | None = None  # (points, 3): x_mm, y_mm, height_um
     spectro_xy_mm: np.ndarray | None = None  # (points, 2)
     spectro: np.ndarray | None = None  # (points, 61)
+    spectro_radius_mm: float = DEFAULT_SPECTRO_RADIUS_MM  # radius of the spectrophotometer's spot
     truth: Path | None = None
     config: dict = field(default_factory=dict)
 
@@ -131,6 +133,9 @@ def load_scanset(path) -> ScanSet:
     if config.get("spectro_points") is not None:
         spectro_path = _inside(root, config["spectro_points"], "spectro_points", where)
         spectro_xy, spectro = _spectro_table(spectro_path, extent)
+    spectro_radius = _number(config.get("spectro_radius_mm", DEFAULT_SPECTRO_RADIUS_MM), "spectro_radius_mm", where)
+    if not spectro_radius > 0:
+        raise ScanSetError(where, "spectro_radius_mm must be positive")
     if config.get("truth") is not None:
         truth = _inside(root, config["truth"], "truth", where, must_exist=False)
 
@@ -138,7 +143,8 @@ def load_scanset(path) -> ScanSet:
         root=root, painting=str(config["painting"]), pixel_pitch_mm=pitch,
         directions_deg=tuple(directions), reference_direction=reference, lamps=tuple(lamps),
         scans=scans, whites=whites, white_reflectance=white_reflectance, responses=responses,
-        prior=prior, laser=laser, spectro_xy_mm=spectro_xy, spectro=spectro, truth=truth, config=config,
+        prior=prior, laser=laser, spectro_xy_mm=spectro_xy, spectro=spectro, spectro_radius_mm=spectro_radius,
+        truth=truth, config=config,
     )
 
 

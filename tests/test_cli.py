@@ -11,7 +11,7 @@ import tifffile
 
 from paintscan_dask import open_archive
 
-COMMANDS = ["simulate", "ingest", "run", "demo"]
+COMMANDS = ["simulate", "ingest", "run", "report", "demo"]
 
 
 def paintscan(*args, cwd=None):
@@ -31,7 +31,12 @@ def test_demo_writes_a_complete_archive_and_says_where(tmp_path):
     archive = tmp_path / "demo" / "archive.zarr"
     assert str(archive) in result.stderr
     assert "Warning" not in result.stderr
+    report = (tmp_path / "demo" / "report.html").read_text()
+    assert "Table 1" in report and "normal error mean (deg)" in report
+    assert report.count("<img") >= 4  # colour, Fig. 8, Fig. 9, Fig. 10
     ds = open_archive(archive)
+    for name in ("affine", "valid", "normal", "albedo", "reflectance", "rgb", "height"):
+        assert name in ds, name
     scan = tifffile.imread(tmp_path / "demo" / "scanset" / "scans" / "d135_white.tif")
     np.testing.assert_array_equal(ds.raw.sel(direction=135, lamp="white").transpose("row", "col", "channel"), scan)
 

@@ -145,6 +145,7 @@ class _Simulation:
             "responses": "calibration/responses.csv",
             "laser_heights": "measurements/laser.csv",
             "spectro_points": "measurements/spectro.csv",
+            "spectro_radius_mm": round(self.spectro_radius_px * self.pitch, 4),
             "truth": "truth.zarr",
         }
         (out / "scanset.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
@@ -174,9 +175,14 @@ class _Simulation:
             rows.append([c * self.pitch, r * self.pitch, z + self.rng.normal(0, LASER_NOISE_UM)])
         return np.array(rows)
 
+    @property
+    def spectro_radius_px(self) -> int:
+        """Radius of the spectrophotometer's spot: SPECTRO_RADIUS_MM, less on small paintings."""
+        return max(1, int(round(min(SPECTRO_RADIUS_MM, self.scene.side_mm / 60) / self.pitch)))
+
     def _spectro_points(self):
-        """Points whose disc (SPECTRO_RADIUS_MM, less on small paintings) holds one paint."""
-        radius = max(1, int(round(min(SPECTRO_RADIUS_MM, self.scene.side_mm / 60) / self.pitch)))
+        """Points whose spot (``spectro_radius_px``) holds one paint."""
+        radius = self.spectro_radius_px
         yy, xx = np.mgrid[-radius:radius + 1, -radius:radius + 1]
         disc = xx**2 + yy**2 <= radius**2
         found, used = [], set()

@@ -1,0 +1,104 @@
+"""Accuracy of an archive against ground truth and measurements: the rows of the paper's Table 1.
+
+Every figure is computed chunk by chunk with dask, so a gigapixel painting is
+evaluated in bounded memory. ``truth`` is a dataset on the painting frame
+like the simulator's ``truth.zarr`` (``paint``, ``normal``, ``height``,
+``affine``); it is optional everywhere but in the shape rows.
+"""
+
+from __future__ import annotations
+
+import dask
+import dask.array as da
+import numpy as np
+import xarray as xr
+from scipy import ndimage
+
+from .reflectance import spectro_point_errors
+
+LID_PAINT = 0
+"""Paint index of the bed's lid in the simulator's truth: not part of the painting."""
+
+
+def painting_mask(truth: xr.Dataset, *, edge_px: int) -> da.Array:
+    """(y, x) bool: the painting, ``edge_px`` away from its edge (the scored area)."""
+    inside = truth.paint.data != LID_PAINT
+    return da.map_overlap(lambda block: ndimage.binary_erosion(block, iterations=edge_px, border_value=0),
+                          inside, depth=edge_px, boundary=False, dtype=bool)
+
+
+def default_edge_px(shape) -> int:
+    """The edge band left out of the scores: 2 % of the painting's size, at least 8 px."""
+    return max(8, int(round(0.02 * min(shape))))
+
+
+def registration_errors(affine, true_affine, mask, *, step: int = 16) -> list[dict]:
+    """Reprojection error (px) per direction: mean and max over painting points on a grid."""
+    sampled = np.asarray(mask[::step, ::step])
+    rows, cols = np.nonzero(sampled)
+    points = np.column_stack([cols * step, rows * step, np.ones(rows.size)])
+    out = []
+    for estimate, truth in zip(np.asarray(affine), np.asarray(true_affine)):
+        error = np.linalg.norm(points @ estimate.T - points @ truth.T, axis=1)
+        out.append({"mean": float(error.mean()), "max": float(error.max())})
+    return out
+
+
+def _angle_deg(n, t):
+    """Angle between unit vectors along axis 0; atan2 of |n x t| and n.t keeps small angles exact."""
+    cross = np.linalg.norm(np.cross(n, t, axis=0), axis=0)
+    return np.degrees(np.arctan2(cross, np.sum(n * t, axis=0)))
+
+
+def normal_errors(normal, true_normal, mask) -> dict:
+    """Angular error (degrees) mean / max / min over ``mask``, and the share of it with a normal."""
+    n = da.asarray(normal).rechunk({0: 3})
+    angle = da.map_blocks(_angle_deg, n, da.asarray(true_normal).rechunk(n.chunks), drop_axis=0, dtype=float)
+    mask = da.asarray(mask).rechunk(angle.chunks)
+    present = da.isfinite(angle) & mask
+    scored = da.where(present, angle, np.nan)
+    mean, worst, best, n_present, n_mask = dask.compute(
+        da.nanmean(scored), da.nanmax(scored), da.nanmin(scored), present.sum(), da.asarray(mask).sum())
+    return {"mean": float(mean), "max": float(worst), "min": float(best), "present": float(n_present / n_mask)}
+
+
+def height_errors(height, true_height, mask) -> dict:
+    """|height - truth| (um) mean and max over ``mask``."""
+    height = da.asarray(height)
+    error = da.where(da.asarray(mask).rechunk(height.chunks),
+                     abs(height - da.asarray(true_height).rechunk(height.chunks)), np.nan)
+    mean, worst = dask.compute(da.nanmean(error), da.nanmax(error))
+    return {"mean": float(mean), "max": float(worst)}
+
+
+def spectro_errors(archive: xr.Dataset, *, radius_mm: float | None = None):
+    """The reflectance at the spectro points against the measurements (``SpectroComparison``)."""
+    if "spectro_reflectance" not in archive or "reflectance" not in archive:
+        return None
+    radius = radius_mm or archive.spectro_reflectance.attrs.get("spot_radius_mm", 0.5)
+    xy = np.column_stack([archive.spectro_x.values, archive.spectro_y.values])
+    return spectro_point_errors(archive.reflectance.data, xy, archive.spectro_reflectance.values,
+                                pitch_mm=float(archive.attrs["pixel_pitch_mm"]), radius_mm=float(radius))
+
+
+def table1(archive: xr.Dataset, truth: xr.Dataset | None = None) -> dict:
+    """The measurable rows of Table 1 for an archive, as a dict of plain numbers."""
+    rows = {}
+    spectro = spectro_errors(archive)
+    if spectro is not None:
+        rows["reflectance_rmse"] = float(spectro.mean_rmse)
+        rows["reflectance_de2000"] = float(spectro.mean_de2000)
+    if truth is None:
+        return rows
+    mask = painting_mask(truth, edge_px=default_edge_px(truth.paint.shape))
+    if "affine" in archive:
+        per_direction = registration_errors(archive.affine.values, truth.affine.values, mask)
+        rows["registration_mean_px"] = max(d["mean"] for d in per_direction)
+        rows["registration_max_px"] = max(d["max"] for d in per_direction)
+    if "normal" in archive:
+        errors = normal_errors(archive.normal.data, truth.normal.data, mask)
+        rows.update({f"normal_{k}_deg" if k != "present" else "normal_present": v for k, v in errors.items()})
+    if "height" in archive:
+        rows.update({f"height_{k}_um": v for k, v in height_errors(archive.height.data, truth.height.data,
+                                                                    mask).items()})
+    return rows
