@@ -43,6 +43,18 @@ def usable(aligned, saturated=None):
     return ok if saturated is None else ok & ~np.asarray(saturated, bool)
 
 
+def quantile_over_directions(values, valid, q):
+    """The ``q`` quantile (nearest rank) of ``values`` (D, ...) over axis 0 where ``valid``; NaN if none.
+
+    Much faster than ``np.nanpercentile`` along a short axis.
+    """
+    ordered = np.sort(np.where(valid, values, np.inf), axis=0)
+    count = valid.sum(axis=0)
+    rank = np.clip(np.rint(q * (count - 1)).astype(int), 0, None)
+    out = np.take_along_axis(ordered, rank[None], axis=0)[0]
+    return np.where(count > 0, out, np.nan)
+
+
 def ratio_select(aligned, light, saturated=None, *, threshold=1.3):
     """Eq. 4 between two lamps; see the module docstring.
 
@@ -68,9 +80,10 @@ def ratio_select(aligned, light, saturated=None, *, threshold=1.3):
         norm = np.sqrt(np.sum(np.asarray(aligned, np.float64) ** 2, axis=2))  # (D, 2, ...)
         both = valid.all(axis=1)
         norm = np.where(both[:, None], norm, np.nan)
-        level = np.log(np.maximum(norm, 1e-12)) - np.nanmedian(np.log(np.maximum(norm, 1e-12)), axis=0)
+        log_norm = np.log(np.maximum(np.nan_to_num(norm), 1e-12))
+        level = log_norm - quantile_over_directions(log_norm, both[:, None], 0.5)
         q = level[:, 0] - level[:, 1]  # log of the normalised ratio
-        q = q - np.nanmedian(q, axis=0)
+        q = q - quantile_over_directions(q, both, 0.5)
     flagged = np.abs(q) >= np.log(threshold)
     # q > 0: lamp 1 too bright (highlight) or lamp 2 too dark (shadow); the larger departure loses
     drop_first = flagged & (np.abs(level[:, 0]) >= np.abs(level[:, 1]))
@@ -91,7 +104,7 @@ def lambertian_residuals(intensity, light, valid):
     return m, light @ m.T
 
 
-def lambertian_select(aligned, light, saturated=None, *, threshold=3.5, noise=0.05, dark=0.25, halo=0.25,
+def lambertian_select(aligned, light, saturated=None, *, threshold=5.0, noise=0.05, dark=0.25, halo=1.0,
                       min_kept=4, max_drop=5):
     """Robust per-pixel Lambertian test; see the module docstring.
 
@@ -131,7 +144,7 @@ def lambertian_select(aligned, light, saturated=None, *, threshold=3.5, noise=0.
     rel = np.zeros(valid.shape)
     for k in range(n_lamp):
         i_k, v_k, l_k = intensity[:, k], valid[:, k], np.asarray(light, np.float64)[:, k]
-        level = np.nanpercentile(np.where(v_k, i_k, np.nan), 75, axis=0)
+        level = quantile_over_directions(i_k, v_k, 0.75)
         v_k &= ~(i_k < dark * level)
         for _ in range(max_drop + 1):
             rel[:, k] = _relative_residual(i_k, l_k, v_k)
@@ -303,7 +316,8 @@ def central_block(cube, size):
 
 
 def select(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, threshold: float | None = None,
-           dark: float = 0.25, kernel: str = "cubic", chunk: int = 512, noise_sample_px: int = 256) -> None:
+           dark: float = 0.25, halo: float | None = 1.0, kernel: str = "cubic", chunk: int = 512,
+           noise_sample_px: int = 256) -> None:
     """Stage ``select``: store ``valid`` (direction, lamp, y, x).
 
     Reads the stored ``aligned`` if the warp stage finished, else computes it lazily
@@ -313,13 +327,13 @@ def select(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, thr
     aligned, saturated, light = _inputs(archive, kernel, chunk)
     if method == "lambertian":
         a, s = (np.asarray(x) for x in (central_block(aligned, noise_sample_px), central_block(saturated, noise_sample_px)))
-        params = {"noise": estimate_noise(a, light, s, dark=dark), "dark": dark,
+        params = {"noise": estimate_noise(a, light, s, dark=dark), "dark": dark, "halo": halo,
                   **({} if threshold is None else {"threshold": threshold})}
     else:
         params = {} if threshold is None else {"threshold": threshold}
     valid = valid_cube(aligned, light, saturated, method=method, **params)
     attrs = {"units": "1", "long_name": "observation kept by data selection", "method": method,
-             **{k: float(v) for k, v in params.items()}}
+             **{k: float(v) for k, v in params.items() if v is not None}}
     template = xr.Dataset({"valid": (("direction", "lamp", "y", "x"), valid, attrs)})
     archive_io.declare(archive, template, {"valid": valid.chunksize})
     store_blocks(valid, archive, "valid", progress=progress)

@@ -1,0 +1,152 @@
+"""Registration: known rotations and shifts under different shading; one small simulated scan set end to end."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import xarray as xr
+import zarr
+from scipy import ndimage
+
+from paintscan_dask.conventions import affine_rotation_deg, placement_affine
+from paintscan_dask.register import (chromaticity, fit_affine, lk_translation, prepare_features, register_archive,
+                                     reprojection_error)
+
+
+def colour_field(size, seed):
+    """A smooth RGB painting (3, size, size): random colour cells, blurred to a band-limited image."""
+    rng = np.random.default_rng(seed)
+    cells = rng.uniform(0.1, 1.0, (3, size // 12, size // 12))
+    field = np.stack([ndimage.zoom(c, 12, order=0) for c in cells])
+    return np.stack([ndimage.gaussian_filter(c, 1.5) for c in field])
+
+
+def shading(shape, seed):
+    """A smooth multiplicative shading field (0.4..1.4), different per scan: lighting from another side."""
+    rng = np.random.default_rng(seed)
+    r, c = np.mgrid[0:shape[0], 0:shape[1]] / shape[0]
+    a, b = rng.uniform(-1, 1, 2)
+    return 0.9 + 0.5 * np.sin(2 * np.pi * (a * c + b * r) * 3 + rng.uniform(0, 6))
+
+
+def scan_of(colour, affine, shape, seed):
+    """Counts (2 lamps, 3, rows, cols) uint16 of the painting seen through ``affine`` (ref -> scan), shaded."""
+    inverse = np.linalg.inv(np.vstack([affine, [0, 0, 1]]))[:2]
+    r, c = np.mgrid[0:shape[0], 0:shape[1]].astype(float)
+    x = inverse[0, 0] * c + inverse[0, 1] * r + inverse[0, 2]
+    y = inverse[1, 0] * c + inverse[1, 1] * r + inverse[1, 2]
+    rgb = np.stack([ndimage.map_coordinates(ch, [y, x], order=3, mode="constant", cval=0.3) for ch in colour])
+    lamps = []
+    for lamp, tint in enumerate(((1.0, 1.0, 1.0), (0.5, 0.7, 1.2))):
+        shade = shading(shape, seed + 10 * lamp)
+        lamps.append(rgb * np.asarray(tint)[:, None, None] * shade)
+    rng = np.random.default_rng(seed)
+    counts = np.stack(lamps) * 30000 * (1 + 0.003 * rng.standard_normal((2, 3) + shape))
+    return np.clip(counts, 0, 65535).astype(np.uint16)
+
+
+def synthetic_archive(path, affines, size=320):
+    colour = colour_field(size + 64, 7)[:, 32:32 + size, 32:32 + size]
+    raw = np.stack([scan_of(colour, a, (size, size), seed=j) for j, a in enumerate(affines)])
+    group = zarr.open_group(str(path), mode="w", zarr_format=3)
+    group.create_array("raw", shape=raw.shape, chunks=(1, 1, 3, 128, 128), dtype=np.uint16)[...] = raw
+    white = np.full((2, 3, size, size), 40000, np.uint16)
+    group.create_array("white_raw", shape=white.shape, chunks=(1, 3, 128, 128), dtype=np.uint16)[...] = white
+    return str(path)
+
+
+@pytest.mark.parametrize("theta", [30.0, 45.0, 180.0 + 2.3])
+def test_known_rotation_and_shift_under_different_shading(tmp_path, theta):
+    size = 320
+    centre = ((size - 1) / 2,) * 2
+    affines = np.stack([placement_affine(0, (0, 0), centre), placement_affine(theta, (3.37, -2.71), centre)])
+    archive = synthetic_archive(tmp_path / "a.zarr", affines, size)
+    result = register_archive(archive, tile_px=64, max_tiles_per_side=8)
+    r, c = np.mgrid[80:240:4, 80:240:4]
+    points = np.column_stack([c.ravel(), r.ravel()]).astype(float)
+    error = reprojection_error(result["affine"][1], affines[1], points)
+    assert error.max() < 0.1, error.max()
+    np.testing.assert_array_equal(result["affine"][0], np.eye(2, 3))
+    assert abs(result["rotation_deg"][1] - affine_rotation_deg(affines[1])) < 0.02
+    assert result["residual_px"][1] < 0.1
+
+
+def test_chromaticity_cancels_shading_and_masks_dark():
+    rng = np.random.default_rng(0)
+    bands = rng.uniform(0.2, 1.0, (2, 3, 8, 8))
+    shade = rng.uniform(0.3, 1.5, (8, 8))
+    a, wa = chromaticity(bands)
+    b, wb = chromaticity(bands * shade)
+    np.testing.assert_allclose(a, b, rtol=1e-5)
+    dark = bands.copy()
+    dark[:, :, 2, 3] = 0.001
+    _, w = chromaticity(dark)
+    assert w[2, 3] == 0 and w.sum() == 63
+
+
+def test_lk_recovers_a_subpixel_shift():
+    colour = colour_field(200, 3)
+    bands = np.stack([colour, colour[::-1]])  # two "lamps"
+    ref, ref_w = prepare_features(bands[..., 60:124, 60:124], None)
+    scan, scan_w = prepare_features(bands[..., 40:150, 40:150], None)
+    # tile pixel (x, y) sits at window pixel (x + 20, y + 20); start 0.6, -0.35 px off
+    matrix = np.array([[1.0, 0, 20 + 0.6], [0, 1.0, 20 - 0.35]])
+    shift, quality = lk_translation(ref, ref_w, scan, scan_w, matrix)
+    assert quality["converged"]
+    np.testing.assert_allclose(shift, [-0.6, 0.35], atol=0.02)
+
+
+def test_fit_affine_rejects_outliers():
+    rng = np.random.default_rng(1)
+    truth = placement_affine(37.0, (4.0, -2.0), (100.0, 100.0))
+    src = rng.uniform(0, 200, (60, 2))
+    dst = src @ truth[:, :2].T + truth[:, 2] + 0.02 * rng.standard_normal((60, 2))
+    dst[:6] += 5.0
+    dst[7] = np.nan
+    for model in ("affine", "similarity", "rigid"):
+        affine, inliers, _ = fit_affine(src, dst, model=model)
+        expected = np.ones(60, bool)
+        expected[:6] = expected[7] = False
+        np.testing.assert_array_equal(inliers, expected)
+        assert reprojection_error(affine, truth, src).max() < 0.03
+    with pytest.raises(ValueError, match="rigid, similarity, affine"):
+        fit_affine(src, dst, model="projective")
+
+
+def test_simulated_scan_set_end_to_end(tmp_path):
+    """N = 384, both lamps opposite, +-3 degrees and +-2 mm: registration, warp and selection.
+
+    The bounds are those of the issue (mean <= 0.15 px, max <= 0.5 px), unrelaxed: at small
+    N the painting (238 px) holds fewer tiles (tile_px=64 here), which still suffices.
+    """
+    from paintscan_dask.pipeline import Workflow, run
+    from paintscan_dask.scanset import load_scanset
+    from paintscan_dask.select import select
+    from paintscan_dask.simulate import simulate_scanset
+    from paintscan_dask.warp import warp
+    from paintscan_dask.register import register
+
+    scans = simulate_scanset(tmp_path / "s", size=384, seed=5, geometry="opposite")
+    archive = run(scans, tmp_path / "a.zarr", workflow=Workflow(name="ingest", stages={"ingest": {}}))
+    scanset = load_scanset(scans)
+    register(scanset, archive, tile_px=64, max_tiles_per_side=8)
+    ds = xr.open_zarr(archive)
+    truth = xr.open_zarr(scans / "truth.zarr")
+    rows, cols = np.nonzero(truth["paint"].values[::2, ::2] > 0)
+    points = np.column_stack([cols * 2, rows * 2]).astype(float)
+    for est, true in zip(ds["affine"].values, truth["affine"].values):
+        error = reprojection_error(est, true, points)
+        assert error.mean() <= 0.15 and error.max() <= 0.5
+    for name in ("affine", "rotation_deg", "light", "registration_residual_px"):
+        assert {"units", "long_name"} <= set(ds[name].attrs)
+    np.testing.assert_allclose(np.linalg.norm(ds["light"].values, axis=-1), 1.0)
+    warp(scanset, archive, chunk=128)
+    select(scanset, archive, chunk=128)
+    ds = xr.open_zarr(archive)
+    assert ds["aligned"].dims == ("direction", "lamp", "channel", "y", "x")
+    assert ds["aligned"].encoding["chunks"] == (8, 2, 3, 128, 128)
+    valid = ds["valid"].values
+    assert valid.dtype == bool and valid.shape == (8, 2, 384, 384)
+    painting = truth["paint"].values > 0
+    assert np.isfinite(ds["aligned"].values[..., painting]).all()
+    assert 0.3 < valid[..., painting].mean() < 0.95  # the small painting is mostly stroke edges

@@ -1,0 +1,107 @@
+"""Data selection: registry, NaN / saturation, shadows and highlights under either lamp geometry."""
+
+from __future__ import annotations
+
+import dask.array as da
+import numpy as np
+import pytest
+
+from paintscan_dask.conventions import light_vector
+from paintscan_dask.errors import PaintscanError
+from paintscan_dask.select import (METHODS, estimate_noise, lambertian_select, ratio_select, select_observations,
+                                   valid_cube)
+
+DIRECTIONS = np.arange(0, 360, 45.0)
+
+
+def lights(lamp_azimuths):
+    """(8, L, 3) light vectors in the painting frame for lamps at ``lamp_azimuths`` in the scanner."""
+    return np.stack([light_vector(np.asarray(lamp_azimuths) - d) for d in DIRECTIONS])
+
+
+def scene(light, *, shape=(40, 50), seed=0, noise=0.005):
+    """Lambertian pixels with random normals (<= 30 degrees tilt) and colours, plus known spoilers.
+
+    Returns aligned (8, L, 3, *shape), and the masks of injected shadows and highlights (8, L, *shape).
+    """
+    rng = np.random.default_rng(seed)
+    tilt = np.deg2rad(rng.uniform(0, 30, shape))
+    azimuth = rng.uniform(0, 2 * np.pi, shape)
+    normal = np.stack([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)])
+    colour = rng.uniform(0.2, 1.0, (light.shape[1], 3) + shape)
+    shade = np.clip(np.einsum("dlc,c...->dl...", light, normal), 0, None) / np.cos(np.pi / 4)
+    aligned = colour[None] * shade[:, :, None]
+    aligned *= 1 + noise * rng.standard_normal(aligned.shape)
+    shadow = np.zeros(shade.shape, bool)
+    highlight = np.zeros(shade.shape, bool)
+    # one cast shadow and one highlight per pixel, in random directions, shared by the lamps
+    # that light from the same side (same light vector)
+    j_shadow = rng.integers(0, 8, shape)
+    j_high = (j_shadow + rng.integers(2, 7, shape)) % 8
+    rows, cols = np.indices(shape)
+    for k in range(light.shape[1]):
+        shadow[j_shadow, k, rows, cols] = True
+        highlight[j_high, k, rows, cols] = True
+    aligned = np.where(shadow[:, :, None], 0.02 * aligned, aligned)
+    aligned = np.where(highlight[:, :, None], aligned + 0.4 * aligned.mean(axis=2, keepdims=True), aligned)
+    return aligned.astype(np.float32), shadow, highlight
+
+
+@pytest.mark.parametrize("geometry", [(0.0, 0.0), (0.0, 180.0)], ids=["same", "opposite"])
+def test_lambertian_finds_shadows_and_highlights_in_both_geometries(geometry):
+    light = lights(geometry)
+    aligned, shadow, highlight = scene(light)
+    noise = estimate_noise(aligned, light)
+    assert 0.002 < noise < 0.02  # the injected 0.5 % noise, seen through the fit
+    valid = lambertian_select(aligned, light, noise=noise, halo=None)  # spoilers here have no spatial halo
+    assert (~valid[shadow]).mean() > 0.99
+    assert (~valid[highlight]).mean() > 0.95
+    assert (~valid[~shadow & ~highlight]).mean() < 0.05
+
+
+def test_ratio_sees_opposite_lamps_only():
+    light = lights((0.0, 180.0))
+    clean, shadow, _ = scene(light, noise=0.002)
+    # undo the injected spoilers: rebuild the clean scene, then shadow one lamp only
+    clean = np.where(shadow[:, :, None], clean / 0.02, clean)
+    one = shadow.copy()
+    one[:, 1] = False
+    valid = ratio_select(np.where(one[:, :, None], 0.02 * clean, clean), light, threshold=1.5)
+    assert (~valid[one]).mean() > 0.9
+    # both lamps from one side: a shadow they share leaves the ratio unchanged
+    same = lights((0.0, 0.0))
+    shared, shadow, _ = scene(same, noise=0.002)
+    valid = ratio_select(shared, same, threshold=1.5)
+    assert (~valid[shadow]).mean() < 0.2
+
+
+def test_nan_and_saturated_are_dropped():
+    light = lights((0.0, 0.0))
+    aligned, _, _ = scene(light, shape=(6, 7))
+    aligned[3, 1, 0, 2, 2] = np.nan
+    saturated = np.zeros((8, 2, 6, 7), bool)
+    saturated[5, 0, 1, 1] = True
+    for method in METHODS:
+        valid = select_observations(aligned, light, saturated, method=method)
+        assert not valid[3, 1, 2, 2] and not valid[5, 0, 1, 1]
+
+
+def test_unknown_method_and_parameter_refused():
+    light = lights((0.0, 0.0))
+    aligned = np.ones((8, 2, 3, 2, 2))
+    with pytest.raises(PaintscanError, match="valid methods: ratio, lambertian"):
+        select_observations(aligned, light, method="median")
+    with pytest.raises(PaintscanError, match="no parameter.*thresh.*it takes: threshold"):
+        select_observations(aligned, light, method="ratio", thresh=2)
+
+
+def test_chunked_equals_unchunked():
+    light = lights((0.0, 180.0))
+    aligned, _, _ = scene(light, shape=(45, 37), seed=3)
+    saturated = np.zeros((8, 2, 45, 37), bool)
+    saturated[2, 0, 10:12, 20] = True
+    expected = select_observations(aligned, light, saturated, noise=0.01)
+    lazy = valid_cube(da.from_array(aligned, chunks=(8, 2, 3, 16, 13)), light,
+                      da.from_array(saturated, chunks=(8, 2, 20, 20)), noise=0.01)
+    assert lazy.chunksize == (8, 2, 16, 13)
+    np.testing.assert_array_equal(lazy.compute(), expected)

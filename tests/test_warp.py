@@ -1,0 +1,134 @@
+"""Warp: white normalisation in the scanner frame, resampling by output chunk, coverage, saturation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import zarr
+
+from paintscan_dask.conventions import WAVELENGTHS, placement_affine
+from paintscan_dask.instrument import response_matrix, white_signal
+from paintscan_dask.warp import (aligned_cube, coverage, saturated_cube, source_window, warp_block,
+                                 white_normalise)
+
+RESPONSES = np.vstack([np.full(WAVELENGTHS.size, v) for v in (0.01, 0.02, 0.03, 0.015, 0.025, 0.035)])
+WHITE_REFLECTANCE = np.full(WAVELENGTHS.size, 0.9)
+
+
+def smooth_image(shape, seed, scale=8.0):
+    """A band-limited positive test image (sum of a few random low-frequency sinusoids)."""
+    rng = np.random.default_rng(seed)
+    r, c = np.mgrid[0:shape[0], 0:shape[1]].astype(float)
+    out = np.full(shape, 2.0)
+    for _ in range(6):
+        k = rng.uniform(-1, 1, 2) / scale
+        out += 0.15 * np.sin(2 * np.pi * (k[0] * c + k[1] * r) + rng.uniform(0, 2 * np.pi))
+    return out
+
+
+def make_archive(path, raw, white, affines):
+    """A minimal archive: what the warp reads (raw, white_raw, responses, white_reflectance, affine)."""
+    group = zarr.open_group(str(path), mode="w", zarr_format=3)
+    for name, data in (("raw", raw), ("white_raw", white)):
+        group.create_array(name, shape=data.shape, chunks=data.shape[:-2] + (64, 64), dtype=np.uint16)[...] = data
+    group.create_array("responses", shape=RESPONSES.shape, dtype=float)[...] = RESPONSES
+    group.create_array("white_reflectance", shape=WHITE_REFLECTANCE.shape, dtype=float)[...] = WHITE_REFLECTANCE
+    group.create_array("affine", shape=np.shape(affines), dtype=float)[...] = affines
+    return str(path)
+
+
+def signal():
+    return white_signal(response_matrix(RESPONSES), WHITE_REFLECTANCE).reshape(2, 3)
+
+
+def test_white_normalise_values_and_zero_white():
+    raw = np.full((2, 3, 2, 2), 1000.0)
+    white = np.full((2, 3, 2, 2), 2000.0)
+    white[0, 0, 0, 0] = 0
+    rho = white_normalise(raw, white, signal())
+    assert rho.dtype == np.float32
+    np.testing.assert_allclose(rho[1, 2, 1, 1], 0.5 * signal()[1, 2], rtol=1e-6)
+    assert np.isnan(rho[0, 0, 0, 0])
+
+
+def test_source_window_is_the_rotated_footprint():
+    affine = placement_affine(45.0, (0.0, 0.0), (500.0, 500.0))
+    window = source_window(affine, slice(450, 550), slice(450, 550), (1000, 1000), 3)
+    r0, r1, c0, c1 = window
+    assert r1 - r0 < 150 and c1 - c0 < 150  # a rotated 100 px block's box, not whole rows
+    corners = np.array([[450, 450], [549, 450], [450, 549], [549, 549]], float) @ affine[:, :2].T + affine[:, 2]
+    assert c0 <= corners[:, 0].min() and corners[:, 0].max() < c1
+    assert r0 <= corners[:, 1].min() and corners[:, 1].max() < r1
+
+
+@pytest.fixture
+def rotated_archive(tmp_path):
+    rows, cols = 200, 170
+    base = smooth_image((rows, cols), 1, scale=20.0)
+    raw = np.stack([np.stack([np.stack([base * 8000 * (1 + 0.1 * ch + 0.05 * lamp) for ch in range(3)])
+                              for lamp in range(2)])] * 2).astype(np.uint16)
+    raw[1, 0, 1, 50, 60] = 65535  # one saturated pixel in direction 1
+    white = np.full((2, 3, rows, cols), 40000, np.uint16)
+    affines = np.stack([placement_affine(0.0, (0, 0), (0, 0)),
+                        placement_affine(12.0, (7.3, -4.6), ((cols - 1) / 2, (rows - 1) / 2))])
+    return make_archive(tmp_path / "a.zarr", raw, white, affines), raw, affines
+
+
+def test_chunked_equals_unchunked_and_nan_outside(rotated_archive):
+    archive, raw, affines = rotated_archive
+    whole = aligned_cube(archive, chunk=256).compute()
+    small = aligned_cube(archive, chunk=48)  # ragged: 200 = 4 x 48 + 8, 170 = 3 x 48 + 26
+    assert small.chunksize == (2, 2, 3, 48, 48)
+    np.testing.assert_allclose(small.compute(), whole, rtol=2e-6)
+    inside = coverage(affines[1], slice(0, 200), slice(0, 170), (200, 170))
+    assert not inside.all() and inside.mean() > 0.5
+    assert np.isnan(whole[1][:, :, ~inside]).all()
+    assert np.isfinite(whole[1][:, :, inside]).all()
+    np.testing.assert_array_equal(saturated_cube(archive, chunk=48).compute(), saturated_cube(archive, chunk=256).compute())
+
+
+def test_reference_direction_is_white_normalised_raw(rotated_archive):
+    archive, raw, _ = rotated_archive
+    got = aligned_cube(archive, chunk=64).compute()[0]
+    expected = raw[0] / 40000.0 * signal()[:, :, None, None]
+    np.testing.assert_allclose(got, expected, rtol=1e-5)
+
+
+def test_rotated_direction_matches_the_mapped_image(rotated_archive):
+    archive, raw, affines = rotated_archive
+    got = aligned_cube(archive, chunk=64).compute()[1, 0, 0]
+    base = raw[1, 0, 0].astype(float) / 40000.0 * signal()[0, 0]
+    # compare with the smooth image evaluated at the mapped positions, away from the edges
+    r, c = np.mgrid[40:160, 40:130]
+    x = affines[1][0, 0] * c + affines[1][0, 1] * r + affines[1][0, 2]
+    y = affines[1][1, 0] * c + affines[1][1, 1] * r + affines[1][1, 2]
+    expected = smooth_image((200, 170), 1, scale=20.0)
+    from scipy.ndimage import map_coordinates
+    truth = map_coordinates(expected, [y, x], order=5) * 8000 / 40000.0 * signal()[0, 0]
+    ok = np.hypot(x - 60, y - 50) > 4  # away from the saturated pixel
+    # uint16 rounding of the scan (0.5 DN in ~16000) dominates: 1e-4 relative
+    assert np.max(np.abs(got[40:160, 40:130] - truth)[ok]) < 2e-4 * truth.mean()
+    assert np.isfinite(base).all()
+
+
+def test_saturation_is_carried_to_the_painting_frame(rotated_archive):
+    archive, _, affines = rotated_archive
+    sat = saturated_cube(archive, chunk=64).compute()
+    assert not sat[0].any() and not sat[1, 1].any()
+    y, x = np.nonzero(sat[1, 0])
+    inverse = np.linalg.inv(np.vstack([affines[1], [0, 0, 1]]))
+    c, r, _ = inverse @ [60, 50, 1]
+    assert 1 <= len(y) <= 6
+    assert np.all(np.hypot(x - c, y - r) < 1.5)
+
+
+def test_unknown_kernel_refused(rotated_archive):
+    archive, _, _ = rotated_archive
+    with pytest.raises(ValueError, match="linear, cubic, quintic"):
+        aligned_cube(archive, kernel="nearest")
+
+
+def test_uncovered_block_is_all_nan():
+    rho, sat = warp_block(None, None, signal(), placement_affine(0, (5000, 0), (0, 0)), slice(0, 10), slice(0, 10),
+                          (100, 100))
+    assert np.isnan(rho).all() and not sat.any()
