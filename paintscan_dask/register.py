@@ -418,6 +418,8 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=128,
                 lo = np.floor(scan.min(axis=0)).astype(int) - margin
                 hi = np.ceil(scan.max(axis=0)).astype(int) + margin
                 key = (r, c)
+                if np.any(lo < 0) or hi[0] > src.cols or hi[1] > src.rows:
+                    continue  # the tile does not lie wholly on this scan
                 if key not in windows:
                     bands, wsat, origin = src.window(j, lo[1], hi[1], lo[0], hi[0])
                     windows[key] = (*prepare_features(bands, wsat, dark=dark), origin)
