@@ -16,3 +16,7 @@ class ScanSetError(PaintscanError):
 
 class ArchiveError(PaintscanError):
     """An archive is missing, incomplete, locked or of the wrong layout."""
+
+
+class RegistrationError(PaintscanError):
+    """A direction could not be registered to the reference."""

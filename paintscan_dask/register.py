@@ -38,15 +38,11 @@ import zarr
 
 from . import archive as archive_io
 from .conventions import affine_rotation_deg, compose_affines
-from .errors import PaintscanError
+from .errors import RegistrationError
 from .instrument import light_vectors
 
 FULL_SCALE = 65535
 MODELS = ("rigid", "similarity", "affine")
-
-
-class RegistrationError(PaintscanError):
-    """A direction could not be registered to the reference."""
 
 
 # ---- kernels ---------------------------------------------------------------------------

@@ -32,7 +32,8 @@ import xarray as xr
 import zarr
 
 from . import archive as archive_io
-from .blockstore import PROGRESS_GROUP, store_blocks
+from .blockstore import store_blocks
+from .observations import is_stored
 from .errors import PaintscanError
 
 
@@ -293,19 +294,13 @@ def _inputs(archive, kernel, chunk):
     from .warp import aligned_cube, saturated_cube
 
     group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
-    if _stored(group, "aligned") and _stored(group, "saturated"):
+    if is_stored(group, "aligned") and is_stored(group, "saturated"):
         aligned = da.from_zarr(group["aligned"])
         saturated = da.from_zarr(group["saturated"])
     else:
         aligned = aligned_cube(archive, kernel=kernel, chunk=chunk)
         saturated = saturated_cube(archive, kernel=kernel, chunk=chunk)
     return aligned, saturated, np.asarray(group["light"][...])
-
-
-def _stored(group, name):
-    """Whether ``name`` is in the archive with every block's completion marker set."""
-    markers = f"{PROGRESS_GROUP}/{name}"
-    return name in group and markers in group and bool(np.all(group[markers][...]))
 
 
 def central_block(cube, size):
