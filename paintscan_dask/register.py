@@ -334,7 +334,19 @@ def _tile_grid(rows, cols, tile_px, max_per_side, border=4):
 
 
 # ---- registering an archive ------------------------------------------------------------
-def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=128, max_tiles_per_side=16,
+MIN_TILE_PX = 128
+
+
+def default_tile_px(rows: int, cols: int, max_tiles_per_side: int) -> int:
+    """Side of the fine-alignment tiles: the tiles of one side span half of it, and are at least 128 px.
+
+    Measured at 8192 px: 128 px tiles left the worst direction 0.43 px off (mean), 256 px tiles 0.11 px;
+    at 1024-2048 px 128 px tiles are within 0.14 px.
+    """
+    return max(MIN_TILE_PX, max(rows, cols) // (2 * max_tiles_per_side))
+
+
+def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None, max_tiles_per_side=16,
                      model="affine", ratio=0.75, dark=0.02, passes=2, min_coverage=0.3):
     """Register every direction of an archive's ``raw`` to the reference direction.
 
@@ -346,8 +358,8 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=128,
         Index of the reference direction (the painting frame).
     sift_size : int
         Side (px) of the block-averaged image for SIFT; the factor is a power of two.
-    tile_px : int
-        Side of the full-resolution tiles of the fine alignment.
+    tile_px : int, optional
+        Side of the full-resolution tiles of the fine alignment; default ``default_tile_px``.
     max_tiles_per_side : int
         At most this many candidate tiles along each side of the scan.
     model : {"rigid", "similarity", "affine"}
@@ -368,6 +380,7 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=128,
     if model not in MODELS:
         raise ValueError(f"model {model!r}: choose one of {', '.join(MODELS)}")
     src = ScanSource(archive)
+    tile_px = tile_px or default_tile_px(src.rows, src.cols, max_tiles_per_side)
     factor = 1
     while max(src.rows, src.cols) / (factor * 2) >= sift_size:
         factor *= 2
@@ -440,7 +453,7 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=128,
             "residual_px": np.array([r[2] for r in results]), "tiles": np.array([r[3] for r in results])}
 
 
-def register(scanset, archive, *, progress=None, sift_size: int = 1024, tile_px: int = 128,
+def register(scanset, archive, *, progress=None, sift_size: int = 1024, tile_px: int | None = None,
              max_tiles_per_side: int = 16, model: str = "affine", ratio: float = 0.75, dark: float = 0.02,
              passes: int = 2) -> None:
     """Stage ``register``: write ``affine``, ``rotation_deg``, ``light`` and ``registration_residual_px``.

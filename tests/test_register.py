@@ -150,3 +150,11 @@ def test_simulated_scan_set_end_to_end(tmp_path):
     painting = truth["paint"].values > 0
     assert np.isfinite(ds["aligned"].values[..., painting]).all()
     assert 0.3 < valid[..., painting].mean() < 0.95  # the small painting is mostly stroke edges
+
+
+def test_default_tiles_grow_with_the_scan():
+    from paintscan_dask.register import MIN_TILE_PX, default_tile_px
+
+    assert default_tile_px(1024, 1024, 16) == MIN_TILE_PX
+    assert default_tile_px(8192, 8192, 16) == 256
+    assert default_tile_px(16384, 12000, 16) == 512
