@@ -14,6 +14,7 @@ import numpy as np
 import xarray as xr
 from scipy import ndimage
 
+from .normals import angle_between_deg
 from .reflectance import spectro_point_errors
 
 LID_PAINT = 0
@@ -44,16 +45,10 @@ def registration_errors(affine, true_affine, mask, *, step: int = 16) -> list[di
     return out
 
 
-def _angle_deg(n, t):
-    """Angle between unit vectors along axis 0; atan2 of |n x t| and n.t keeps small angles exact."""
-    cross = np.linalg.norm(np.cross(n, t, axis=0), axis=0)
-    return np.degrees(np.arctan2(cross, np.sum(n * t, axis=0)))
-
-
 def normal_errors(normal, true_normal, mask) -> dict:
     """Angular error (degrees) mean / max / min over ``mask``, and the share of it with a normal."""
     n = da.asarray(normal).rechunk({0: 3})
-    angle = da.map_blocks(_angle_deg, n, da.asarray(true_normal).rechunk(n.chunks), drop_axis=0, dtype=float)
+    angle = da.map_blocks(angle_between_deg, n, da.asarray(true_normal).rechunk(n.chunks), drop_axis=0, dtype=float)
     mask = da.asarray(mask).rechunk(angle.chunks)
     present = da.isfinite(angle) & mask
     scored = da.where(present, angle, np.nan)

@@ -323,19 +323,25 @@ def normals_dask(aligned, valid, light, *, weights, albedo_lamp=0, albedo_model:
 
 # ---- metrics and figures (Table 1 rows, Fig. 9) --------------------------------------------
 
+def angle_between_deg(n, t) -> np.ndarray:
+    """Angle (degrees) between vectors along axis 0 of ``n`` and ``t``; NaN where either is NaN.
+
+    atan2 of |n x t| and n.t keeps precision at small angles, where arccos of n.t loses it.
+    """
+    n = np.asarray(n, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    cross = np.linalg.norm(np.cross(n, t, axis=0), axis=0)
+    return np.degrees(np.arctan2(cross, np.sum(n * t, axis=0)))
+
+
 def angular_error_deg(normal, truth, mask=None) -> dict:
     """Angle (degrees) between estimated and true unit normals (3, ...): mean, max, min over a mask.
 
     Pixels where either is NaN are left out; ``mask`` (bool, ...) restricts
     further. Returns ``{"mean", "max", "min", "count"}`` (Table 1's normal rows).
     """
-    n = np.asarray(normal, dtype=np.float64)
-    t = np.asarray(truth, dtype=np.float64)
-    cos = np.sum(n * t, axis=0) / (np.linalg.norm(n, axis=0) * np.linalg.norm(t, axis=0))
-    # atan2 of |n x t| and n.t keeps precision at small angles
-    cross = np.linalg.norm(np.cross(n, t, axis=0), axis=0)
-    angle = np.degrees(np.arctan2(cross, np.sum(n * t, axis=0)))
-    keep = np.isfinite(cos)
+    angle = angle_between_deg(normal, truth)
+    keep = np.isfinite(angle)
     if mask is not None:
         keep &= np.asarray(mask, dtype=bool)
     a = angle[keep]
