@@ -12,9 +12,16 @@ highlights by one of the tests of ``METHODS``:
 ``"lambertian"``
     Per pixel and lamp, a robust Lambertian fit ``I_j = m . l_j`` over the directions
     (``I`` = sum of the lamp's three channels, ``l_j`` the registered light vectors):
-    observations darker than ``dark`` times the pixel's median are shadows; then, one at a
-    time, the observation with the largest relative residual is dropped while it exceeds
-    ``threshold`` noise sigmas and more than ``min_kept`` remain. Works for any lamp geometry.
+    observations darker than ``dark`` times the pixel's upper quartile are shadows; then, one
+    at a time, the observation with the largest relative residual is dropped while it exceeds
+    ``threshold`` times the local scatter and more than ``min_kept`` remain; finally the
+    neighbours of highlights that are brighter than the fit go too. Works for any lamp geometry.
+
+    The scatter is local because the model error is: on smooth paint the residuals are the
+    sensor noise (~0.7 %), but where the relief changes within a pixel each direction, rotated
+    on the bed, resamples it differently and clean residuals reach 5 % and more. One global
+    sigma dropped 25-32 % of the clean observations of simulated paintings; the local scatter,
+    at the same highlight and shadow recall, 21-25 % (``docs/method.md``).
 
 References
 ----------
@@ -25,11 +32,13 @@ scanner" (the seed paper), Eq. 4 and Eq. 9.
 from __future__ import annotations
 
 import inspect
+import warnings
 
 import dask.array as da
 import numpy as np
 import xarray as xr
 import zarr
+from scipy import ndimage
 
 from . import archive as archive_io
 from .blockstore import store_blocks
@@ -97,16 +106,29 @@ def lambertian_residuals(intensity, light, valid):
     """Weighted least-squares ``m`` of ``I_j = m . l_j`` per pixel and the predictions.
 
     ``intensity``, ``valid`` (D, P); ``light`` (D, 3). Returns ``m`` (P, 3), ``pred`` (D, P).
+    The 3 x 3 normal equations are solved in closed form (adjugate), batched over pixels.
     """
     w = valid.astype(np.float64)
-    normal = np.einsum("dp,di,dj->pij", w, light, light) + 1e-9 * np.eye(3)
-    rhs = np.einsum("dp,dp,di->pi", w, np.where(valid, intensity, 0.0), light)
-    m = np.linalg.solve(normal, rhs[..., None])[..., 0]
+    outer = (light[:, :, None] * light[:, None, :]).reshape(len(light), 9)
+    normal = (w.T @ outer).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
+    rhs = (w * np.where(valid, intensity, 0.0)).T @ light
+    m = _solve3(normal, rhs)
     return m, light @ m.T
 
 
-def lambertian_select(aligned, light, saturated=None, *, threshold=5.0, noise=0.05, dark=0.25, halo=1.0,
-                      min_kept=4, max_drop=5):
+def _solve3(a, b):
+    """Solve the (P, 3, 3) systems ``a x = b`` (b: (P, 3)) by the adjugate; 10x faster than linalg.solve."""
+    c0 = np.cross(a[:, 1], a[:, 2])
+    c1 = np.cross(a[:, 2], a[:, 0])
+    c2 = np.cross(a[:, 0], a[:, 1])
+    det = np.einsum("pi,pi->p", a[:, 0], c0)
+    adj_b = c0 * b[:, :1] + c1 * b[:, 1:2] + c2 * b[:, 2:]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return adj_b / det[:, None]
+
+
+def lambertian_select(aligned, light, saturated=None, *, threshold=8.0, noise=0.05, dark=0.25, halo=1.0,
+                      halo_px=2, min_kept=4, max_drop=5, scatter_px=5):
     """Robust per-pixel Lambertian test; see the module docstring.
 
     Parameters
@@ -116,20 +138,34 @@ def lambertian_select(aligned, light, saturated=None, *, threshold=5.0, noise=0.
         Unit light vectors in the painting frame (registered rotation).
     threshold : float
         Drop an observation whose relative residual ``(I - m.l) / max(m.l, 0.3 mean I)``
-        exceeds ``threshold * noise`` (in units of the measured noise).
+        exceeds ``threshold`` times the local scatter (below). A strict test: the weaker
+        rims of highlights go by the ``halo`` growth from their cores.
     noise : float
-        Relative sigma of a clean observation about the Lambertian fit (``estimate_noise``).
+        Relative sigma of a clean observation about the Lambertian fit on smooth paint
+        (``estimate_noise``): the floor of the local scatter.
     dark : float
         Observations below ``dark`` times the pixel's upper-quartile intensity (over
         directions) are shadows.
     halo : float
-        Highlight halo, in units of ``noise``: an observation next to (3 x 3, same
-        direction and lamp) a saturated or too-bright observation is dropped when its own
-        residual exceeds ``halo * noise``. Needs 2-D blocks (..., y, x); ``None`` turns it off.
+        Highlight halo, in units of the local scatter: an observation next to (3 x 3, same
+        direction and lamp) a saturated, too-bright or halo observation is dropped when its
+        own residual exceeds ``halo`` scatters. Needs 2-D blocks (..., y, x); ``None`` turns
+        it off.
+    halo_px : int
+        Rounds of that growth: how far (px) the halo reaches from a highlight's core. The
+        default is the reach of the warp's cubic kernel, over which it spreads a highlight.
     min_kept : int
         Never keep fewer (3 unknowns of Eq. 9, plus one to check them).
     max_drop : int
         At most this many residual drops per pixel and lamp.
+    scatter_px : int or None
+        Window of the local scatter. Where the relief changes within a pixel, every direction
+        resamples it differently, so clean observations scatter about the fit by several times
+        the noise (measured: ~0.7 % on smooth paint, ~5 % on impasto). The scatter is
+        the median, over the window and over all directions and lamps, of 1.4826 |residual|
+        after setting each pixel's two worst observations aside (``SCATTER_TRIM``), never
+        below ``noise``. Needs
+        2-D blocks; ``None`` uses ``noise`` everywhere.
 
     Returns
     -------
@@ -140,32 +176,79 @@ def lambertian_select(aligned, light, saturated=None, *, threshold=5.0, noise=0.
     d, n_lamp = valid.shape[:2]
     spatial = valid.shape[2:]
     intensity = np.nansum(np.asarray(aligned, np.float64), axis=2).reshape(d, n_lamp, -1)
+    light = np.asarray(light, np.float64)
     valid = valid.reshape(d, n_lamp, -1)
+    for k in range(n_lamp):
+        level = quantile_over_directions(intensity[:, k], valid[:, k], 0.75)
+        valid[:, k] &= ~(intensity[:, k] < dark * level)
+    scale = np.full(valid.shape[-1], float(noise))
+    if scatter_px is not None and len(spatial) == 2:
+        scale = local_scatter(intensity, light, valid, spatial, floor=noise, size=scatter_px).reshape(-1)
     bright = np.zeros(valid.shape, bool)
     rel = np.zeros(valid.shape)
     for k in range(n_lamp):
-        i_k, v_k, l_k = intensity[:, k], valid[:, k], np.asarray(light, np.float64)[:, k]
-        level = quantile_over_directions(i_k, v_k, 0.75)
-        v_k &= ~(i_k < dark * level)
-        for _ in range(max_drop + 1):
-            rel[:, k] = _relative_residual(i_k, l_k, v_k)
-            score = np.where(v_k, np.abs(rel[:, k]), -np.inf)
-            worst = np.argmax(score, axis=0)
-            columns = np.arange(score.shape[1])
-            drop = (score[worst, columns] > threshold * noise) & (v_k.sum(axis=0) > min_kept)
-            if not drop.any():
-                break
-            bright[worst[drop], k, columns[drop]] |= rel[worst[drop], k, columns[drop]] > 0
-            v_k[worst[drop], np.nonzero(drop)[0]] = False
-        valid[:, k] = v_k
+        rel[:, k], bright[:, k] = _drop_outliers(intensity[:, k], light[:, k], valid[:, k], threshold * scale,
+                                                 min_kept=min_kept, max_drop=max_drop)
     valid = valid.reshape(d, n_lamp, *spatial)
     if halo is not None and len(spatial) == 2:
         seeds = bright.reshape(valid.shape)
         if saturated is not None:
             seeds |= np.asarray(saturated, bool)
-        near = _dilate(seeds)
-        valid &= ~(near & (rel.reshape(valid.shape) > halo * noise))
+        excess = rel.reshape(valid.shape) > halo * scale.reshape(spatial)
+        for _ in range(halo_px):
+            grown = _dilate(seeds) & excess & valid
+            valid &= ~grown
+            seeds = seeds | grown
     return valid
+
+
+def _drop_outliers(intensity, light, valid, limit, *, min_kept, max_drop):
+    """Drop, one per round, each pixel's worst observation while its |residual| > ``limit``.
+
+    Updates ``valid`` (D, P) in place; returns the final relative residuals and the mask of
+    observations dropped for being too bright. Only pixels that dropped one are refitted.
+    """
+    rel = _relative_residual(intensity, light, valid)
+    bright = np.zeros(valid.shape, bool)
+    active = np.arange(valid.shape[1])
+    for _ in range(max_drop):
+        sub_valid, sub_rel = valid[:, active], rel[:, active]
+        score = np.where(sub_valid, np.abs(sub_rel), -np.inf)
+        worst = np.argmax(score, axis=0)
+        columns = np.arange(active.size)
+        drop = (score[worst, columns] > limit[active]) & (sub_valid.sum(axis=0) > min_kept)
+        if not drop.any():
+            break
+        active, worst = active[drop], worst[drop]
+        bright[worst, active] = rel[worst, active] > 0
+        valid[worst, active] = False
+        rel[:, active] = _relative_residual(intensity[:, active], light, valid[:, active])
+    return rel, bright
+
+
+SCATTER_TRIM = 2
+"""Observations per pixel and lamp set aside before the local scatter is measured: a cast shadow
+the ``dark`` test missed and a highlight can spoil the same pixel."""
+
+
+def local_scatter(intensity, light, valid, spatial, *, floor, size):
+    """(y, x) robust local scatter of the relative residuals (``lambertian_select``'s ``scatter_px``)."""
+    d, n_lamp = valid.shape[:2]
+    residual = np.full(valid.shape, np.nan)
+    columns = np.arange(valid.shape[-1])
+    for k in range(n_lamp):
+        trimmed = valid[:, k].copy()
+        for _ in range(SCATTER_TRIM):
+            rel = _relative_residual(intensity[:, k], light[:, k], trimmed)
+            worst = np.argmax(np.where(trimmed, np.abs(rel), -np.inf), axis=0)
+            trimmed[worst, columns] &= trimmed.sum(axis=0) <= 4
+        rel = _relative_residual(intensity[:, k], light[:, k], trimmed)
+        residual[:, k] = np.where(trimmed, np.abs(rel), np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels (nothing usable) take the floor
+        per_pixel = 1.4826 * np.nanmedian(residual.reshape(d * n_lamp, *spatial), axis=0)
+    per_pixel = np.where(np.isfinite(per_pixel), per_pixel, floor)
+    return np.maximum(ndimage.median_filter(per_pixel, size=size, mode="nearest"), floor)
 
 
 def _relative_residual(intensity, light, valid):
@@ -195,10 +278,11 @@ def estimate_noise(aligned, light, saturated=None, *, dark=0.25, iterations=10):
     relative residuals at pixels whose fit keeps at least 5 observations (over-determined by 2).
     """
     valid = lambertian_select(aligned, light, saturated, threshold=0.0, noise=1.0, dark=dark, halo=None,
-                              max_drop=1)
+                              max_drop=1, scatter_px=None)
     sigma = _residual_mad(aligned, light, valid)
     for _ in range(iterations):
-        valid = lambertian_select(aligned, light, saturated, threshold=3.0, noise=sigma, dark=dark, halo=None)
+        valid = lambertian_select(aligned, light, saturated, threshold=3.0, noise=sigma, dark=dark, halo=None,
+                                  scatter_px=None)
         new = _residual_mad(aligned, light, valid)
         if abs(new - sigma) < 0.02 * sigma:
             return new
@@ -222,8 +306,19 @@ def _residual_mad(aligned, light, valid):
 METHODS = {"ratio": ratio_select, "lambertian": lambertian_select}
 """Selection methods by name."""
 DEFAULT_METHOD = "lambertian"
-HALO_PX = 1
-"""Neighbours a chunk reads from each side (the 3 x 3 highlight halo)."""
+
+
+def halo_px(method, params) -> int:
+    """Neighbours a chunk must read from each side: the highlight halo's reach plus half the scatter window.
+
+    The halo grows from cores found with their own scatter window, so this is a safe bound.
+    """
+    if method != "lambertian":
+        return 0
+    defaults = inspect.signature(lambertian_select).parameters
+    value = {name: params.get(name, defaults[name].default) for name in ("scatter_px", "halo", "halo_px")}
+    halo = 0 if value["halo"] is None else int(value["halo_px"])
+    return halo + (0 if value["scatter_px"] is None else int(value["scatter_px"]) // 2)
 
 
 def select_observations(aligned, light, saturated=None, *, method=DEFAULT_METHOD, **params):
@@ -268,8 +363,7 @@ def valid_cube(aligned, light, saturated=None, *, method=DEFAULT_METHOD, **param
     """Lazy ``valid`` (direction, lamp, y, x) from a dask ``aligned`` cube, chunk by chunk.
 
     Each chunk of ``aligned`` must hold whole direction/lamp/channel stacks. Chunks read a
-    one-pixel halo of their neighbours (the highlight halo test), so the result does not
-    depend on the chunking.
+    halo of their neighbours (``halo_px``), so the result does not depend on the chunking.
     """
     check_method(method, params)
     if aligned.numblocks[:3] != (1, 1, 1):
@@ -279,15 +373,16 @@ def valid_cube(aligned, light, saturated=None, *, method=DEFAULT_METHOD, **param
         saturated = da.zeros(aligned.shape[:2] + aligned.shape[3:], dtype=bool,
                              chunks=aligned.chunks[:2] + aligned.chunks[3:])
     saturated = saturated.rechunk(aligned.chunks[:2] + aligned.chunks[3:])
-    a = da.overlap.overlap(aligned, depth={3: HALO_PX, 4: HALO_PX}, boundary="none")
-    s = da.overlap.overlap(saturated, depth={2: HALO_PX, 3: HALO_PX}, boundary="none")
+    depth = halo_px(method, params)
+    a = da.overlap.overlap(aligned, depth={3: depth, 4: depth}, boundary="none")
+    s = da.overlap.overlap(saturated, depth={2: depth, 3: depth}, boundary="none")
 
     def block(a_block, s_block):
         return select_observations(a_block, light, s_block[:, :, 0], method=method, **params)
 
     out = da.map_blocks(block, a, s[:, :, None], drop_axis=2, dtype=bool,
                         meta=np.empty((0, 0, 0, 0), dtype=bool))
-    return da.overlap.trim_internal(out, {2: HALO_PX, 3: HALO_PX}, boundary="none")
+    return da.overlap.trim_internal(out, {2: depth, 3: depth}, boundary="none")
 
 
 def _inputs(archive, kernel, chunk):

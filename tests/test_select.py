@@ -105,3 +105,23 @@ def test_chunked_equals_unchunked():
                       da.from_array(saturated, chunks=(8, 2, 20, 20)), noise=0.01)
     assert lazy.chunksize == (8, 2, 16, 13)
     np.testing.assert_array_equal(lazy.compute(), expected)
+
+
+def test_local_scatter_spares_clean_observations_on_rough_paint():
+    """Where clean observations scatter 5 x more (a rough half), one global sigma drops them; the
+    local scatter keeps them, and still finds the highlights of the smooth half."""
+    light = lights((0.0, 0.0))
+    aligned, shadow, highlight = scene(light, shape=(40, 60), noise=0.005)
+    rng = np.random.default_rng(1)
+    rough = np.zeros(aligned.shape[-2:], bool)
+    rough[:, 30:] = True
+    aligned = np.where(rough, aligned * (1 + 0.03 * rng.standard_normal(aligned.shape)), aligned).astype(np.float32)
+    noise = estimate_noise(aligned[..., :30], light)
+    clean_rough = ~shadow & ~highlight & rough
+    global_sigma = lambertian_select(aligned, light, noise=noise, halo=None, scatter_px=None)
+    local = lambertian_select(aligned, light, noise=noise, halo=None)
+    dropped_global, dropped_local = (~global_sigma[clean_rough]).mean(), (~local[clean_rough]).mean()
+    assert dropped_global > 3 * dropped_local  # measured 0.12 and 0.004
+    assert dropped_local < 0.05
+    assert (~local[highlight & ~rough]).mean() > 0.95
+    assert (~local[shadow]).mean() > 0.95
