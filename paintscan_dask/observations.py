@@ -65,3 +65,34 @@ def observations(archive, *, chunk: int | None = None) -> Observations:
         H=response_matrix(np.asarray(group["responses"][...])),
         pitch_mm=float(group.attrs["pixel_pitch_mm"]),
     )
+
+
+def stored_with_halo(archive, name: str, depth: int) -> da.Array:
+    """A finished variable whose blocks are its Zarr chunks plus ``depth`` px of the neighbours.
+
+    Like ``da.overlap.overlap(stored(...), depth on the last two axes, boundary="none")``, so
+    ``da.overlap.trim_internal`` undoes it, but every block reads its own window straight from
+    the store. Overlap instead slices neighbouring chunks in memory, and the scheduler then keeps
+    rows of whole chunks alive until every neighbour has taken its slice (measured at 8k:
+    select's peak RSS passed 2.8 GiB that way).
+    """
+    archive = str(archive)
+    group = zarr.open_group(archive, mode="r", use_consolidated=False)
+    array = stored(group, name)
+    spatial = array.ndim - 2
+    chunks = list(array.chunks)
+    for axis in (spatial, spatial + 1):
+        n = len(chunks[axis])
+        chunks[axis] = tuple(c + depth * ((i > 0) + (i < n - 1)) for i, c in enumerate(chunks[axis]))
+    edges = [np.cumsum((0,) + array.chunks[axis]) for axis in (spatial, spatial + 1)]
+
+    def read(block_info=None):
+        location = block_info[None]["chunk-location"]
+        window = [slice(None)] * spatial
+        for edge, index in zip(edges, location[spatial:]):
+            window.append(slice(max(edge[index] - depth, 0), min(edge[index + 1] + depth, edge[-1])))
+        return zarr.open_array(archive, path=name, mode="r")[tuple(window)]
+
+    return da.map_blocks(read, chunks=tuple(chunks), dtype=array.dtype,
+                         meta=np.empty((0,) * array.ndim, dtype=array.dtype),
+                         name=f"{name}-halo{depth}-{da.core.tokenize(archive, name, depth)}")

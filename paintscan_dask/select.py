@@ -42,7 +42,7 @@ from scipy import ndimage
 
 from . import archive as archive_io
 from .blockstore import store_blocks
-from .observations import is_stored
+from .observations import is_stored, stored_with_halo
 from .errors import PaintscanError
 
 
@@ -376,26 +376,31 @@ def valid_cube(aligned, light, saturated=None, *, method=DEFAULT_METHOD, **param
     depth = halo_px(method, params)
     a = da.overlap.overlap(aligned, depth={3: depth, 4: depth}, boundary="none")
     s = da.overlap.overlap(saturated, depth={2: depth, 3: depth}, boundary="none")
+    return valid_of_haloed(a, s, light, depth, method=method, **params)
+
+
+def valid_of_haloed(aligned, saturated, light, depth, *, method=DEFAULT_METHOD, **params) -> da.Array:
+    """``valid_cube`` on blocks that already carry ``depth`` px of their neighbours (boundary "none")."""
+    light = np.asarray(light, np.float64)
 
     def block(a_block, s_block):
         return select_observations(a_block, light, s_block[:, :, 0], method=method, **params)
 
-    out = da.map_blocks(block, a, s[:, :, None], drop_axis=2, dtype=bool,
+    out = da.map_blocks(block, aligned, saturated[:, :, None], drop_axis=2, dtype=bool,
                         meta=np.empty((0, 0, 0, 0), dtype=bool))
     return da.overlap.trim_internal(out, {2: depth, 3: depth}, boundary="none")
 
 
 def _inputs(archive, kernel, chunk):
+    """aligned, saturated (dask), light, and whether the first two are stored."""
     from .warp import aligned_cube, saturated_cube
 
     group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
+    light = np.asarray(group["light"][...])
     if is_stored(group, "aligned") and is_stored(group, "saturated"):
-        aligned = da.from_zarr(group["aligned"])
-        saturated = da.from_zarr(group["saturated"])
-    else:
-        aligned = aligned_cube(archive, kernel=kernel, chunk=chunk)
-        saturated = saturated_cube(archive, kernel=kernel, chunk=chunk)
-    return aligned, saturated, np.asarray(group["light"][...])
+        return da.from_zarr(group["aligned"]), da.from_zarr(group["saturated"]), light, True
+    return (aligned_cube(archive, kernel=kernel, chunk=chunk), saturated_cube(archive, kernel=kernel, chunk=chunk),
+            light, False)
 
 
 def central_block(cube, size):
@@ -410,18 +415,24 @@ def select(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, thr
            noise_sample_px: int = 256) -> None:
     """Stage ``select``: store ``valid`` (direction, lamp, y, x).
 
-    Reads the stored ``aligned`` if the warp stage finished, else computes it lazily
-    (``kernel``, ``chunk``). For ``"lambertian"`` the noise sigma is measured once on the
+    Reads the stored ``aligned`` if the warp stage finished (each block its own haloed
+    window, ``stored_with_halo``), else computes it lazily (``kernel``, ``chunk``). For ``"lambertian"`` the noise sigma is measured once on the
     central ``noise_sample_px`` square (so every chunk uses the same threshold).
     """
-    aligned, saturated, light = _inputs(archive, kernel, chunk)
+    aligned, saturated, light, from_store = _inputs(archive, kernel, chunk)
     if method == "lambertian":
         a, s = (np.asarray(x) for x in (central_block(aligned, noise_sample_px), central_block(saturated, noise_sample_px)))
         params = {"noise": estimate_noise(a, light, s, dark=dark), "dark": dark, "halo": halo,
                   **({} if threshold is None else {"threshold": threshold})}
     else:
         params = {} if threshold is None else {"threshold": threshold}
-    valid = valid_cube(aligned, light, saturated, method=method, **params)
+    check_method(method, params)
+    depth = halo_px(method, params)
+    if from_store and aligned.chunks[3:] == saturated.chunks[2:]:
+        valid = valid_of_haloed(stored_with_halo(archive, "aligned", depth), stored_with_halo(archive, "saturated", depth),
+                                light, depth, method=method, **params)
+    else:
+        valid = valid_cube(aligned, light, saturated, method=method, **params)
     attrs = {"units": "1", "long_name": "observation kept by data selection", "method": method,
              **{k: float(v) for k, v in params.items() if v is not None}}
     template = xr.Dataset({"valid": (("direction", "lamp", "y", "x"), valid, attrs)})

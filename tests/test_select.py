@@ -125,3 +125,20 @@ def test_local_scatter_spares_clean_observations_on_rough_paint():
     assert dropped_local < 0.05
     assert (~local[highlight & ~rough]).mean() > 0.95
     assert (~local[shadow]).mean() > 0.95
+
+
+def test_stored_with_halo_reads_what_overlap_would(tmp_path):
+    import zarr
+
+    from paintscan_dask.blockstore import PROGRESS_GROUP
+    from paintscan_dask.observations import stored_with_halo
+
+    data = np.random.default_rng(0).random((2, 3, 70, 90)).astype(np.float32)
+    root = zarr.open_group(str(tmp_path / "a.zarr"), mode="w")
+    root.create_array("x", shape=data.shape, chunks=(2, 3, 32, 40), dtype=data.dtype)[...] = data
+    root.require_group(PROGRESS_GROUP).create_array("x", shape=(1, 1, 3, 3), dtype=bool, fill_value=True)
+    haloed = stored_with_halo(tmp_path / "a.zarr", "x", 3)
+    expected = da.overlap.overlap(da.from_array(data, chunks=(2, 3, 32, 40)), depth={2: 3, 3: 3}, boundary="none")
+    assert haloed.chunks == expected.chunks
+    np.testing.assert_array_equal(haloed.compute(), expected.compute())
+    np.testing.assert_array_equal(da.overlap.trim_internal(haloed, {2: 3, 3: 3}, boundary="none").compute(), data)
