@@ -335,15 +335,22 @@ def _tile_grid(rows, cols, tile_px, max_per_side, border=4):
 
 # ---- registering an archive ------------------------------------------------------------
 MIN_TILE_PX = 128
+SMALL_SCAN_TILES = 4
+"""On a scan smaller than ``SMALL_SCAN_TILES * MIN_TILE_PX``, tiles shrink to a quarter of its side."""
+SMALLEST_TILE_PX = 32
 
 
 def default_tile_px(rows: int, cols: int, max_tiles_per_side: int) -> int:
-    """Side of the fine-alignment tiles: the tiles of one side span half of it, and are at least 128 px.
+    """Side of the fine-alignment tiles: the tiles of one side span half of it, and are at least 128 px;
+    but at most a quarter of the shorter side (at least 32 px), so that a small scan still holds a few.
 
     Measured at 8192 px: 128 px tiles left the worst direction 0.43 px off (mean), 256 px tiles 0.11 px;
-    at 1024-2048 px 128 px tiles are within 0.14 px.
+    at 1024-2048 px 128 px tiles are within 0.14 px. Below 512 px (a quicklook's binned scans), 128 px
+    tiles left too few on the painting ("too few tiles aligned" at 256 and 384 px); a quarter of the side
+    registered simulated 256 and 384 px scan sets to 0.19 px mean, 0.39 px max (worst direction).
     """
-    return max(MIN_TILE_PX, max(rows, cols) // (2 * max_tiles_per_side))
+    tile = max(MIN_TILE_PX, max(rows, cols) // (2 * max_tiles_per_side))
+    return max(SMALLEST_TILE_PX, min(tile, min(rows, cols) // SMALL_SCAN_TILES))
 
 
 def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None, max_tiles_per_side=16,
@@ -439,7 +446,7 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None
                 centre = np.array([c + (tile_px - 1) / 2, r + (tile_px - 1) / 2])
                 centres.append(centre)
                 found.append(affine[:, :2] @ (centre + v) + affine[:, 2] if q["converged"] else [np.nan] * 2)
-            centres, found = np.array(centres), np.array(found, float)
+            centres, found = np.array(centres, float).reshape(-1, 2), np.array(found, float).reshape(-1, 2)
             if np.isfinite(found).all(axis=1).sum() < 6:
                 raise RegistrationError(f"direction index {j}: too few tiles aligned")
             affine, inliers, resid = fit_affine(centres, found, model=model)

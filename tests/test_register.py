@@ -158,3 +158,7 @@ def test_default_tiles_grow_with_the_scan():
     assert default_tile_px(1024, 1024, 16) == MIN_TILE_PX
     assert default_tile_px(8192, 8192, 16) == 256
     assert default_tile_px(16384, 12000, 16) == 512
+    assert default_tile_px(512, 600, 16) == MIN_TILE_PX  # unchanged down to 512 px
+    assert default_tile_px(384, 384, 16) == 96  # smaller scans (quicklooks): a quarter of the side
+    assert default_tile_px(256, 300, 8) == 64
+    assert default_tile_px(100, 100, 16) == 32
