@@ -53,7 +53,10 @@ def declare(archive, template: xr.Dataset, chunks: dict[str, tuple]) -> None:
     ``template`` holds dask-backed data variables (never computed) and numpy
     coordinates (written now). ``chunks`` gives each variable's Zarr chunk
     shape. Variables already declared with the same shape keep their data and
-    progress (a resumed run); others are declared afresh.
+    progress (a resumed run); others are declared afresh. The coordinates are
+    written every time: a run killed while declaring may have left one
+    declared but never filled (it would read as fill values), and they are
+    small.
     """
     archive = Path(archive)
     exists = (archive / "zarr.json").is_file()
@@ -62,8 +65,8 @@ def declare(archive, template: xr.Dataset, chunks: dict[str, tuple]) -> None:
         with _quiet():
             existing = {name: group[name].shape for name in group.array_keys()}
         keep = [n for n, v in template.data_vars.items() if existing.get(n) == v.shape]
-        template = template.drop_vars(keep + [c for c in template.coords if c in existing])
-        if not template.data_vars:
+        template = template.drop_vars(keep)
+        if not template.data_vars and not template.coords:
             return
         for name in template.data_vars:
             reset_progress(archive, name)
@@ -86,10 +89,21 @@ def read_attrs(archive) -> dict:
     return dict(zarr.open_group(str(archive), mode="r", use_consolidated=False).attrs)
 
 
+def members(archive) -> list[str]:
+    """Names of the arrays and groups in the archive's root group."""
+    with _quiet():
+        return list(zarr.open_group(str(archive), mode="r", use_consolidated=False).keys())
+
+
+def jsonable(attrs: dict) -> dict:
+    """``attrs`` as plain JSON types (numpy scalars and arrays, tuples and paths converted)."""
+    return json.loads(json.dumps(attrs, default=_jsonable))
+
+
 def update_attrs(archive, **attrs) -> None:
     """Set root attributes (JSON-serialisable) and refresh the consolidated metadata."""
     group = zarr.open_group(str(archive), mode="r+", use_consolidated=False)
-    group.attrs.update(json.loads(json.dumps(attrs, default=_jsonable)))
+    group.attrs.update(jsonable(attrs))
     with _quiet():
         zarr.consolidate_metadata(str(archive))
 

@@ -164,21 +164,28 @@ def scanset_digest(scanset: ScanSet) -> str:
 
 
 def _prepare(scanset: ScanSet, archive: Path) -> None:
-    """Start a new archive, or check that an existing one belongs to this scan set."""
+    """Start a new archive, or check that an existing one belongs to this scan set.
+
+    A new archive's root group is created with all its attributes in one write
+    (one atomic key), so that a run killed at any moment leaves either no group
+    or one that a rerun recognises as its own.
+    """
+    import zarr
+
     digest = scanset_digest(scanset)
     if (archive / "zarr.json").is_file():
         attrs = archive_io.read_attrs(archive)
         if attrs.get("paintscan_format") != archive_io.ARCHIVE_FORMAT:
-            raise ArchiveError(f"{archive}: exists and is not a paintscan archive; choose another -o")
-        if attrs.get("scanset_digest") != digest:
+            if attrs or archive_io.members(archive):
+                raise ArchiveError(f"{archive}: exists and is not a paintscan archive; choose another -o")
+            # an empty group without attributes: what a run killed while creating it left, when that took
+            # two writes; started afresh
+        elif attrs.get("scanset_digest") != digest:
             raise ArchiveError(f"{archive}: was made from another scan set ({attrs.get('scanset_path')}); "
                                "choose another -o or delete it")
-        return
-    import zarr
-
-    zarr.open_group(str(archive), mode="a", zarr_format=3)  # not "w": it would delete the lock file
-    archive_io.update_attrs(
-        archive,
+        else:
+            return
+    attrs = dict(
         paintscan_format=archive_io.ARCHIVE_FORMAT,
         paintscan_status=archive_io.STATUS_INCOMPLETE,
         paintscan_stages={},
@@ -193,6 +200,9 @@ def _prepare(scanset: ScanSet, archive: Path) -> None:
         title=f"paintscan archive of {scanset.painting}",
         Conventions="CF-1.10",
     )
+    # not mode "w": it would delete the lock file
+    zarr.open_group(str(archive), mode="a", zarr_format=3, attributes=archive_io.jsonable(attrs))
+    archive_io.update_attrs(archive, **attrs)  # (again: overwrites an empty group's, consolidates)
 
 
 def _record(archive: Path, stage: str, **record) -> None:

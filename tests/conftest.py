@@ -1,6 +1,12 @@
-"""Scan sets written by plain tifffile, as another tool would write them."""
+"""Scan sets written by plain tifffile, as another tool would write them; one simulated painting run end to end."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -81,3 +87,58 @@ def make_scanset(root, *, shape=(150, 170), layout="strips", seed=0, white_per_d
 def scanset_dir(tmp_path):
     root, _ = make_scanset(tmp_path / "scanset")
     return root
+
+
+# ---- one simulated painting and its uninterrupted full-resolution run, shared by the whole-run tests ----
+PAINTING_SIZE = 256
+PAINTING_SEED = 11
+RUN_OPTIONS = ("--set", "ingest.chunk=128", "--set", "warp.chunk=128", "--set", "select.chunk=128")
+"""The default workflow with 128 px chunks, so that every stage of a 256 px painting writes several blocks."""
+
+
+def paintscan_command(*args) -> list[str]:
+    return [sys.executable, "-m", "paintscan_dask.cli", *map(str, args)]
+
+
+@dataclass(frozen=True)
+class FullRun:
+    scanset: Path
+    archive: Path
+    seconds: float  # wall time of the uninterrupted `paintscan run` subprocess, start to exit
+
+    def command(self, archive, *extra) -> list[str]:
+        return paintscan_command("-q", "run", self.scanset, "-o", archive, *RUN_OPTIONS, *extra)
+
+
+@pytest.fixture(scope="session")
+def full_run(tmp_path_factory) -> FullRun:
+    """A simulated 256 px painting and the archive of `paintscan run` (default workflow, threads) on it."""
+    from paintscan_dask.simulate import simulate_scanset
+
+    scanset = simulate_scanset(tmp_path_factory.mktemp("painting") / "scanset", size=PAINTING_SIZE,
+                               seed=PAINTING_SEED)
+    archive = tmp_path_factory.mktemp("full") / "archive.zarr"
+    run = FullRun(scanset, archive, 0.0)
+    start = time.monotonic()
+    subprocess.run(run.command(archive), check=True)
+    return FullRun(scanset, archive, time.monotonic() - start)
+
+
+def assert_same_archive(expected, actual) -> None:
+    """Every variable (data and coordinates) of two archives: names, dims, dtype, attrs and values, bit for bit
+    (NaN equal to NaN); and the root attributes that describe the content."""
+    import xarray as xr
+
+    a, b = xr.open_zarr(expected), xr.open_zarr(actual)
+    assert sorted(a.variables) == sorted(b.variables)
+    for name in a.variables:
+        x, y = a[name], b[name]
+        assert x.dims == y.dims and x.dtype == y.dtype, name
+        assert x.attrs == y.attrs, name
+        values_x, values_y = x.values, y.values
+        assert np.array_equal(values_x, values_y, equal_nan=values_x.dtype.kind in "fc"), \
+            f"{name} differs at {np.count_nonzero(values_x != values_y)} of {values_x.size} values"
+    for key in ("paintscan_format", "paintscan_status", "scanset_digest", "pixel_pitch_mm", "workflow", "bin"):
+        assert a.attrs.get(key) == b.attrs.get(key), key
+    params = {s: r.get("params") for s, r in a.attrs["paintscan_stages"].items()}
+    assert params == {s: r.get("params") for s, r in b.attrs["paintscan_stages"].items()}
