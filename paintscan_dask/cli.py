@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -12,6 +13,7 @@ from .errors import PaintscanError
 
 DEMO_SIZE = 2048
 DEMO_SEED = 2026
+DEFAULT_DASHBOARD_PORT = 8787  # pipeline.DEFAULT_DASHBOARD_PORT (not imported: --help stays fast)
 
 log = logging.getLogger("paintscan")
 
@@ -39,7 +41,7 @@ def _run(args, workflow_name=None) -> None:
     from .pipeline import load_workflow, run, scheduler
 
     workflow = load_workflow(workflow_name or args.workflow, args.set)
-    with scheduler(args.cluster, args.scheduler) as client:
+    with scheduler(args.cluster, args.scheduler, dashboard_port=args.dashboard_port) as client:
         archive = run(args.scanset, args.output, workflow=workflow, progress=None if client else _progress_factory())
     log.info("archive written to %s", archive)
 
@@ -99,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
         where.add_argument("--cluster", choices=["local"],
                            help="start a dask.distributed LocalCluster of process workers (prints the dashboard URL)")
         where.add_argument("--scheduler", metavar="ADDRESS", help="join an existing dask.distributed scheduler")
+        sub.add_argument("--dashboard-port", type=int, default=DEFAULT_DASHBOARD_PORT, metavar="PORT",
+                         help=f"port of the --cluster local dashboard on 127.0.0.1 (default {DEFAULT_DASHBOARD_PORT}; "
+                              "0: any free port; the real address is printed)")
         sub.set_defaults(func=lambda args, workflow=workflow: _run(args, workflow))
 
     report = commands.add_parser("report", help="an HTML report of an archive (Table 1, Fig. 8-10)",
@@ -118,6 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    # dask.distributed logs every worker start and stop at INFO through our handler; keep its warnings
+    # only (read when dask is first imported, and inherited by the worker processes; the variable wins)
+    os.environ.setdefault("DASK_DISTRIBUTED__LOGGING__DISTRIBUTED", "warning")
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="paintscan: %(message)s", stream=sys.stderr)
     try:

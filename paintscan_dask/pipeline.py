@@ -109,14 +109,23 @@ def load_workflow(name_or_path=None, overrides=()) -> Workflow:
     return _check_workflow(workflow, path)
 
 
+DEFAULT_DASHBOARD_PORT = 8787
+
+
 @contextmanager
-def scheduler(cluster: str | None = None, address: str | None = None):
+def scheduler(cluster: str | None = None, address: str | None = None, *,
+              dashboard_port: int = DEFAULT_DASHBOARD_PORT):
     """Where dask computes: threads (default), a new LocalCluster, or an existing cluster.
 
-    Yields the ``distributed.Client`` or None for the threaded scheduler.
+    ``dashboard_port`` is the port of a new LocalCluster's dashboard on 127.0.0.1: 0 for any
+    free one (dask also moves to a free one, with a warning, when the port is taken). The
+    dashboard's real address is logged. Yields the ``distributed.Client`` or None for the
+    threaded scheduler.
     """
     if cluster not in (None, "local"):
         raise PaintscanError(f"--cluster {cluster!r}: the only cluster paintscan starts is 'local'")
+    if isinstance(dashboard_port, bool) or not isinstance(dashboard_port, int) or not 0 <= dashboard_port <= 65535:
+        raise PaintscanError(f"--dashboard-port {dashboard_port!r}: give a TCP port, 0..65535 (0: any free one)")
     if cluster is None and address is None:
         with dask.config.set(scheduler="threads"):
             yield None
@@ -132,8 +141,8 @@ def scheduler(cluster: str | None = None, address: str | None = None):
             log.info("joined the cluster at %s; dashboard: %s", address, client.dashboard_link)
             yield client
         return
-    with LocalCluster(processes=True, threads_per_worker=1, dashboard_address="127.0.0.1:8787") as local, \
-            Client(local) as client:
+    with LocalCluster(processes=True, threads_per_worker=1, host="127.0.0.1",
+                      dashboard_address=f"127.0.0.1:{dashboard_port}") as local, Client(local) as client:
         log.info("started a LocalCluster of %d process workers; dashboard: %s",
                  len(local.workers), client.dashboard_link)
         yield client

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import queue
+import re
+import subprocess
+import threading
+import time
 import urllib.request
 
 import numpy as np
@@ -13,7 +18,7 @@ from paintscan_dask.pipeline import load_workflow, run, scheduler, stage_paramet
 
 INGEST = load_workflow("ingest")
 
-from conftest import make_scanset
+from conftest import assert_same_archive, make_scanset
 
 
 def test_default_workflow_lists_stages_with_valid_parameters():
@@ -50,10 +55,17 @@ def test_changed_parameters_on_an_existing_archive_are_refused(tmp_path):
         run(root, archive, workflow=load_workflow("ingest", overrides=["ingest.chunk=32"]))
 
 
+@pytest.mark.parametrize("port", [-1, 65536, 80.5, True])
+def test_bad_dashboard_port_is_refused(port):
+    with pytest.raises(PaintscanError, match="--dashboard-port"):
+        with scheduler("local", dashboard_port=port):
+            pass
+
+
 def test_process_workers_give_the_threaded_result_and_serve_the_dashboard(tmp_path):
     root, _ = make_scanset(tmp_path / "scanset", shape=(300, 260), seed=9)
     threaded = run(root, tmp_path / "threads.zarr", workflow=load_workflow("ingest", overrides=["ingest.chunk=128"]))
-    with scheduler("local") as client:
+    with scheduler("local", dashboard_port=0) as client:  # any free port: no clash with another cluster
         assert client is not None and len(client.scheduler_info()["workers"]) >= 1
         assert all(w["nthreads"] == 1 for w in client.scheduler_info()["workers"].values())
         distributed = run(root, tmp_path / "procs.zarr", workflow=load_workflow("ingest", overrides=["ingest.chunk=128"]))
@@ -63,3 +75,39 @@ def test_process_workers_give_the_threaded_result_and_serve_the_dashboard(tmp_pa
     a, b = xr.open_zarr(threaded), xr.open_zarr(distributed)
     for name in ("raw", "white_raw"):
         np.testing.assert_array_equal(a[name].values, b[name].values)
+
+
+def test_paintscan_run_on_a_local_cluster_serves_its_dashboard_during_the_run(tmp_path, full_run):
+    """`paintscan run --cluster local` (process workers) of the default workflow: the printed dashboard
+    answers over loopback while the run goes on, and the archive equals the threaded run's bit for bit
+    (the same graph and kernels; only where the tasks run differs)."""
+    archive = tmp_path / "cluster.zarr"
+    command = full_run.command(archive, "--cluster", "local", "--dashboard-port", "0")
+    command.remove("-q")  # the dashboard's address is logged at INFO
+    process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+    lines = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(line) for line in process.stderr], daemon=True).start()
+    log, url, answers = [], None, []
+    while process.poll() is None:
+        while not lines.empty():
+            log.append(lines.get())
+            found = re.search(r"dashboard: (http://127\.0\.0\.1:[1-9]\d*/status)", log[-1])
+            url = url or (found and found.group(1))
+        if url and len(answers) < 4:
+            for path in ("/health", "/status"):
+                try:
+                    with urllib.request.urlopen(url.replace("/status", path), timeout=5) as answer:
+                        reply = (path, answer.status, answer.read()[:10])
+                except OSError:
+                    continue  # the dashboard closes at the very end of the run
+                if process.poll() is None:  # the run was still going when the answer came
+                    answers.append(reply)
+        time.sleep(0.25)
+    time.sleep(0.5)
+    while not lines.empty():
+        log.append(lines.get())
+    assert process.returncode == 0, "".join(log)
+    assert url, "no dashboard address printed:\n" + "".join(log)
+    assert ("/health", 200, b"ok") in answers, answers
+    assert any(path == "/status" and status == 200 for path, status, _ in answers), answers
+    assert_same_archive(full_run.archive, archive)
