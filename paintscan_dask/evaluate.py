@@ -21,6 +21,23 @@ LID_PAINT = 0
 """Paint index of the bed's lid in the simulator's truth: not part of the painting."""
 
 
+def truth_on_grid(truth: xr.Dataset, factor: int) -> xr.Dataset:
+    """The truth on the grid of an archive ingested with ``bin`` = ``factor`` (the quicklook).
+
+    Binned pixel (r, c) is centred on full-resolution pixel (N r, N c) (``ingest.bin_window``), so the
+    truth is read there (every N-th pixel of the painting frame and of the scanner frame), and the
+    affines become ``S^-1 A S`` with ``S = diag(N, N, 1)``: the same linear part, the translation / N.
+    """
+    if factor == 1:
+        return truth
+    every = slice(None, None, factor)
+    out = truth.isel({dim: every for dim in ("y", "x", "row", "col") if dim in truth.dims})
+    if "affine" in out:
+        out = out.assign(affine=out.affine.copy(data=np.concatenate(
+            [out.affine.values[..., :2], out.affine.values[..., 2:] / factor], axis=-1)))
+    return out.assign_attrs(pixel_pitch_mm=truth.attrs.get("pixel_pitch_mm", np.nan) * factor, bin=factor)
+
+
 def painting_mask(truth: xr.Dataset, *, edge_px: int) -> da.Array:
     """(y, x) bool: the painting, ``edge_px`` away from its edge (the scored area)."""
     inside = truth.paint.data != LID_PAINT

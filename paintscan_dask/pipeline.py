@@ -26,6 +26,7 @@ import yaml
 from . import archive as archive_io
 from .errors import ArchiveError, PaintscanError
 from .height import height_stage
+from .ingest import check_parameters as check_ingest_parameters
 from .ingest import ingest
 from .normals import normals_stage
 from .reflectance import reflectance_stage
@@ -47,6 +48,10 @@ STAGES = {
     "height": height_stage,
 }
 """Every stage by name; a workflow picks and orders them."""
+
+PARAMETER_CHECKS = {"ingest": check_ingest_parameters}
+"""Stages whose parameter values are checked when a workflow is loaded, before any archive is touched:
+a value refused only once the stage ran would already be recorded in the archive."""
 
 DEFAULT_WORKFLOW = "archive"
 
@@ -74,6 +79,8 @@ def _check_workflow(workflow: Workflow, where) -> Workflow:
         if unknown:
             raise PaintscanError(f"{where}: stage {stage!r} has no parameter(s) {', '.join(unknown)}; "
                                  f"it takes: {', '.join(accepted) or 'none'}")
+        if stage in PARAMETER_CHECKS:
+            PARAMETER_CHECKS[stage](**params)
     return workflow
 
 
@@ -243,6 +250,7 @@ def run(scanset_path, archive, *, workflow: Workflow | None = None, stages=None,
         parameters, a locked archive, or an unknown stage name.
     """
     workflow = workflow or load_workflow()
+    _check_workflow(workflow, f"workflow {workflow.name}")
     selected = list(workflow.stages) if stages is None else list(stages)
     unknown = [s for s in selected if s not in workflow.stages]
     if unknown:

@@ -120,6 +120,9 @@ def write_report(archive, output, *, truth=None) -> Path:
         candidate = Path(ds.attrs.get("scanset_path", "")) / "truth.zarr"
         truth = candidate if candidate.is_dir() else None
     truth_ds = xr.open_zarr(truth) if truth is not None else None
+    factor = int(ds.attrs.get("bin", 1))
+    if truth_ds is not None and factor > 1 and truth_ds.paint.shape != (ds.sizes["y"], ds.sizes["x"]):
+        truth_ds = evaluate.truth_on_grid(truth_ds, factor)  # a quicklook of the truth's scan set
     if truth_ds is not None and truth_ds.paint.shape != (ds.sizes["y"], ds.sizes["x"]):
         raise ArchiveError(f"{truth}: its grid {truth_ds.paint.shape} is not the archive's painting frame")
     title = f"paintscan report: {ds.attrs.get('painting', Path(archive).name)}"
