@@ -1,4 +1,4 @@
-"""Held-out evaluation of the reflectance estimators (run by hand, ~1 min on 2 cores).
+"""Held-out evaluation and timing of the reflectance estimators (run by hand, ~1 min on 2 cores).
 
 Every estimator of ``reflectance.METHODS`` is scored on test spectra that its prior never saw:
 
@@ -17,16 +17,29 @@ scan and for the white paper (a different white pixel per direction); then white
 more on dark paints. The pipeline's own ``combine_observations`` averages the 8 observations and
 ``noise_variance`` measures sigma^2 from their spread, as on a painting.
 
-    python benchmarks/reflectance_estimators.py [--seed 0] [--calibration-error 0.0]
+    python benchmarks/reflectance_estimators.py [--seed 0] [--calibration-error 0.0] [--noise-seeds 1]
     python benchmarks/reflectance_estimators.py --painting 384 7 same [--radius-mm 0.16]
+    OPENBLAS_NUM_THREADS=1 python benchmarks/reflectance_estimators.py --timing 65536 [--repeats 5]
+    OPENBLAS_NUM_THREADS=1 python benchmarks/reflectance_estimators.py --painting 1024 7 same --timing 512
 
 ``--painting SIZE SEED GEOMETRY`` instead simulates a scan set (``paintscan_dask.simulate``) and
 runs this module's stage on it with the *other* stages replaced by the simulator's truth
 (registration: the true affines; data selection: the true shadow/highlight/saturation masks;
 normals: the true ones), then scores the estimate at the scan set's 20 spectro points.
 
+``--noise-seeds K`` observes every test set K times with independent noise and scores all K x n
+estimates (the sets are small: 24 to 99 spectra, so one draw of noise moves a mean RMSE by ~0.0005).
+
 ``--calibration-error e`` adds a smooth relative error of about e (rms) to the true responses
 that the estimator does not know (a real scanner's responses are measured, not known).
+
+``--timing N`` times the estimators (``estimate_reflectance``, one process, after one untimed
+call that builds the cached indexes) on N pixels, each a different random KM mixture of
+ColorChecker paints observed as above with 20 % of the observations dropped at random (the worst
+case for ``local-wiener``, whose pixels share work by cell); with ``--painting`` instead on the
+first N x N pixels of the simulated painting's shading-corrected band values. The methods run
+interleaved ``--repeats`` times; the table gives the medians of wall and CPU time per pixel (CPU
+time is the steadier one on a shared machine). Set ``OPENBLAS_NUM_THREADS=1`` for one core.
 """
 
 from __future__ import annotations
@@ -90,21 +103,31 @@ def observe(spectra, H, rng, *, calibration_error=0.0):
     return aligned, valid, light
 
 
-def evaluate(prior, tests, H, methods, rng, *, calibration_error=0.0):
+def evaluate(prior, tests, H, methods, rng, *, calibration_error=0.0, noise_seeds=1):
+    """Score every method on every test set; with ``noise_seeds`` > 1 each set is observed that many
+    times (independent noise) and the means and maxima are over all the estimates."""
     rows = []
     for test_name, spectra in tests.items():
-        aligned, valid, light = observe(spectra, H, rng, calibration_error=calibration_error)
-        rho, count = rf.combine_observations(aligned, valid, None, light, 45.0)
-        sigma2 = rf.noise_variance(aligned, valid, None, light, 45.0)
+        errors = {method: ([], [], 0.0) for method in methods}
+        for _ in range(noise_seeds):
+            aligned, valid, light = observe(spectra, H, rng, calibration_error=calibration_error)
+            rho, count = rf.combine_observations(aligned, valid, None, light, 45.0)
+            sigma2 = rf.noise_variance(aligned, valid, None, light, 45.0)
+            for method in methods:
+                rf.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)  # warm caches
+                t0 = time.perf_counter()
+                est = rf.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
+                dt = time.perf_counter() - t0
+                est = est[:, 0].T  # (n, 61)
+                e_list, de_list, total = errors[method]
+                e_list.append(rmse(est, spectra))
+                de_list.append(delta_e2000(est, spectra))
+                errors[method] = (e_list, de_list, total + dt)
         for method in methods:
-            t0 = time.perf_counter()
-            est = rf.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
-            dt = time.perf_counter() - t0
-            est = est[:, 0].T  # (n, 61)
-            e = rmse(est, spectra)
-            de = delta_e2000(est, spectra)
+            e_list, de_list, total = errors[method]
+            e, de = np.concatenate(e_list), np.concatenate(de_list)
             rows.append((test_name, method, len(spectra), e.mean(), e.max(), de.mean(), de.max(),
-                         1e6 * dt / len(spectra)))
+                         1e6 * total / len(e)))
     return rows, sigma2
 
 
@@ -116,8 +139,58 @@ def table(title, rows):
         print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]:.4f} | {r[4]:.4f} | {r[5]:.2f} | {r[6]:.2f} | {r[7]:.0f} |")
 
 
-def evaluate_painting(size, seed, geometry, methods, radius_mm, workdir=None):
-    """Score the reflectance stage on a simulated painting, other stages replaced by truth."""
+def time_methods(rho, count, sigma2, H, prior, methods, repeats, truth=None):
+    """Median wall and CPU time per pixel of each method on rho (B, P), interleaved; mean RMSE if truth.
+
+    rho is taken in float32, as the pipeline's kernel gets it from the archive's float32 ``aligned``.
+    """
+    rho = np.asarray(rho, dtype=np.float32)
+    n = rho.shape[1]
+    for method in methods:  # untimed: builds the cached indexes (local-wiener, adaptive-wiener)
+        rf.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
+    wall = {m: [] for m in methods}
+    cpu = {m: [] for m in methods}
+    est = {}
+    for _ in range(repeats):
+        for method in methods:
+            t0, c0 = time.perf_counter(), time.process_time()
+            est[method] = rf.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
+            wall[method].append(time.perf_counter() - t0)
+            cpu[method].append(time.process_time() - c0)
+    rows = []
+    for method in methods:
+        e = rmse(est[method].T, truth).mean() if truth is not None else np.nan
+        rows.append((method, n, 1e6 * np.median(wall[method]) / n, 1e6 * np.median(cpu[method]) / n,
+                     1e6 * min(cpu[method]) / n, 1e6 * max(cpu[method]) / n, e))
+    return rows
+
+
+def timing_table(title, rows, repeats):
+    import os
+
+    print(f"\n### {title}\n")
+    print(f"{repeats} interleaved repeats, OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}\n")
+    print("| method | pixels | wall us/px (median) | CPU us/px (median) | CPU us/px (min-max) | mean RMSE |")
+    print("|---|---|---|---|---|---|")
+    for m, n, w, c, lo, hi, e in rows:
+        print(f"| {m} | {n} | {w:.2f} | {c:.2f} | {lo:.2f}-{hi:.2f} | {e:.4f} |")
+
+
+def timing_pixels(n, rng, H):
+    """n pixels, each a random KM mixture of ColorChecker paints, observed with 20 % dropped observations."""
+    spectra = random_km_mixtures(reflectance_set("colorchecker"), n, rng)
+    aligned, valid, light = observe(spectra, H, rng)
+    valid &= rng.uniform(size=valid.shape) >= 0.2
+    rho, count = rf.combine_observations(aligned, valid, None, light, 45.0)
+    sigma2 = rf.noise_variance(aligned, valid, None, light, 45.0)
+    return rho[:, 0], count[:, 0], sigma2, spectra
+
+
+def evaluate_painting(size, seed, geometry, methods, radius_mm, workdir=None, timing=None, repeats=5):
+    """Score the reflectance stage on a simulated painting, other stages replaced by truth.
+
+    With ``timing`` (a side in px), instead time the estimators on that corner of the painting.
+    """
     import tempfile
     from pathlib import Path
 
@@ -158,6 +231,12 @@ def evaluate_painting(size, seed, geometry, methods, radius_mm, workdir=None):
     light = painting_light_vector(azimuths, 45.0, truth.rotation_deg.values[:, None])
     cube = da.from_array(aligned, chunks=(n_dir, n_lamp, 3, 128, 128))
     sigma2 = rf.noise_variance_dask(cube, valid, truth.normal.values, light)
+    if timing:
+        t = min(timing, n)
+        rho, count = rf.combine_observations(aligned[..., :t, :t], valid[..., :t, :t], truth.normal.values[:, :t, :t],
+                                             light)
+        return time_methods(rho.reshape(len(rho), -1), count.reshape(len(count), -1), sigma2, H,
+                            default_prior(), methods, repeats)
     rows = []
     for method in methods:
         for normal in (truth.normal.values, None):
@@ -177,23 +256,43 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--calibration-error", type=float, default=0.0)
+    parser.add_argument("--noise-seeds", type=int, default=1,
+                        help="observe every test set this many times (independent noise); scores over all")
     parser.add_argument("--methods", nargs="*", default=list(rf.METHODS))
     parser.add_argument("--skip-dev", action="store_true")
     parser.add_argument("--skip-test", action="store_true")
     parser.add_argument("--painting", nargs=3, metavar=("SIZE", "SEED", "GEOMETRY"))
     parser.add_argument("--radius-mm", type=float, default=0.16,
                         help="spectro disc radius (the simulator's uniform discs: min(0.6, side/60) mm)")
+    parser.add_argument("--timing", type=int, metavar="N",
+                        help="time the methods on N synthetic pixels (with --painting: an N x N corner)")
+    parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats of --timing")
+    parser.add_argument("--workdir", help="where --painting simulates its scan set (default: a temporary folder)")
     args = parser.parse_args(argv)
     if args.painting:
         size, seed, geometry = int(args.painting[0]), int(args.painting[1]), args.painting[2]
-        table("simulated painting, spectro points", evaluate_painting(size, seed, geometry, args.methods,
-                                                                      args.radius_mm))
+        rows = evaluate_painting(size, seed, geometry, args.methods, args.radius_mm, workdir=args.workdir,
+                                 timing=args.timing, repeats=args.repeats)
+        if args.timing:
+            timing_table(f"timing: simulated painting {size} px seed {seed} {geometry}, "
+                         f"{min(args.timing, size)}^2 px corner", rows, args.repeats)
+        else:
+            table("simulated painting, spectro points", rows)
+        return
+    if args.timing:
+        rng = np.random.default_rng(args.seed)
+        H = scanner_H()
+        rho, count, sigma2, spectra = timing_pixels(args.timing, rng, H)
+        timing_table(f"timing: {args.timing} random KM mixtures of ColorChecker paints, seed {args.seed}",
+                     time_methods(rho, count, sigma2, H, default_prior(), args.methods, args.repeats, spectra),
+                     args.repeats)
         return
     rng = np.random.default_rng(args.seed)
     H = scanner_H()
     ce = args.calibration_error
     print(f"noise: shot (full well {FULL_WELL_E:.0f} e-) + read {READ_NOISE_DN} DN, 16 bit, white {WHITE_DN:.0f} DN "
-          f"at reflectance {WHITE_REFLECTANCE}, 8 directions; calibration error {ce}; seed {args.seed}")
+          f"at reflectance {WHITE_REFLECTANCE}, 8 directions; calibration error {ce}; seed {args.seed}; "
+          f"{args.noise_seeds} noise draw(s) per test set")
 
     if not args.skip_dev:
         fam_a, fam_b = ("cie2017-tcs",), ("nist-cqs", "cie1995-tcs")
@@ -202,7 +301,7 @@ def main(argv=None):
             measured = np.vstack([reflectance_set(n) for n in test_sets])
             tests = {"+".join(test_sets): measured,
                      "KM mixtures of " + "+".join(test_sets): random_km_mixtures(measured, 200, rng)}
-            rows, s2 = evaluate(prior, tests, H, args.methods, rng, calibration_error=ce)
+            rows, s2 = evaluate(prior, tests, H, args.methods, rng, calibration_error=ce, noise_seeds=args.noise_seeds)
             table(f"development: prior {prior.name} ({len(prior)} spectra)", rows)
 
     if not args.skip_test:
@@ -211,7 +310,7 @@ def main(argv=None):
         tests = {"colorchecker": cc,
                  "KM mixtures of colorchecker": random_km_mixtures(cc, 200, rng),
                  "colorchecker-ohta": reflectance_set("colorchecker-ohta")}
-        rows, s2 = evaluate(prior, tests, H, args.methods, rng, calibration_error=ce)
+        rows, s2 = evaluate(prior, tests, H, args.methods, rng, calibration_error=ce, noise_seeds=args.noise_seeds)
         table(f"held-out test: default prior {prior.name} ({len(prior)} spectra)", rows)
         print(f"\nmeasured sigma^2 per band (last test set): {' '.join(f'{v:.2e}' for v in s2)}; "
               f"sigma relative to the white's signal: "

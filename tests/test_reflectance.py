@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from paintscan_dask import reflectance as rf
+from paintscan_dask.colour_preview import delta_e2000, rmse
 from paintscan_dask.conventions import WAVELENGTHS, painting_light_vector
 from paintscan_dask.errors import PaintscanError
 from paintscan_dask.instrument import response_matrix, responses_from_parts
@@ -158,7 +159,7 @@ def test_nan_in_nan_out_dtype_and_dims_kept(H, small_prior, method):
     assert s64.dtype == np.float64
 
 
-@pytest.mark.parametrize("method", ["wiener", "centred-wiener", "adaptive-wiener"])
+@pytest.mark.parametrize("method", ["wiener", "centred-wiener", "adaptive-wiener", "local-wiener"])
 def test_lamp_fallback_uses_the_other_lamps_three_bands(H, small_prior, method):
     truth = reflectance_set("nist-cqs")[:3]
     rho = (truth @ H.T).T  # (6, 3)
@@ -201,7 +202,7 @@ def test_count_divides_the_noise(H, small_prior):
 
 def test_bounded_methods_stay_in_0_1(H, small_prior):
     rho = np.array([[3.0, 0.01, 2.0, 0.0, 4.0, 0.2]]).T * H.sum(axis=1)[:, None] / 3
-    for method in ("wiener-bounded", "centred-wiener-bounded", "adaptive-wiener-bounded"):
+    for method in ("wiener-bounded", "centred-wiener-bounded", "adaptive-wiener-bounded", "local-wiener-bounded"):
         s = rf.estimate_reflectance(rho, H, method=method, prior=small_prior, noise=1e-4)
         assert s.min() >= 0 and s.max() <= 1
 
@@ -268,11 +269,13 @@ def scene(H, rows=13, cols=11, seed=3):
     return truth, aligned, valid, normal, light
 
 
-@pytest.mark.parametrize("method", ["wiener", "adaptive-wiener-bounded"])
+@pytest.mark.parametrize("method", ["wiener", "adaptive-wiener-bounded", "local-wiener-bounded"])
 def test_chunked_equals_unchunked_and_dims(H, small_prior, method):
     truth, aligned, valid, normal, light = scene(H)
     noise = rf.noise_variance(aligned, valid, normal, light, 45.0)
-    whole = rf.reflectance_kernel(aligned, valid, normal, light, H, method=method, prior=small_prior, noise=noise)
+    # the dask layer builds local-wiener's metric for a pixel seen in all 8 directions, whatever the tile
+    whole = rf.reflectance_kernel(aligned, valid, normal, light, H, method=method, prior=small_prior, noise=noise,
+                                  metric_noise=noise / 8)
     cube = da.from_array(aligned, chunks=(8, 2, 3, (5, 8), (4, 4, 3)))
     valid_lazy = da.from_array(valid, chunks=(8, 2, 7, 6))  # other chunks: rechunked to the cube's
     lazy = rf.reflectance(cube, valid_lazy, normal, light, H, method=method, prior=small_prior, noise=noise)
@@ -356,3 +359,124 @@ def test_noise_variance_with_lamps_of_different_coverage():
     valid[:, 1, :20] = False  # the blue lamp covers a third of the tile
     est = rf.noise_variance(aligned, valid, None, light)
     np.testing.assert_allclose(np.sqrt(est), 0.01, rtol=0.1)
+
+
+# ------------------------------------------------------------------ held-out accuracy of the default
+
+@pytest.fixture(scope="module")
+def held_out(H):
+    """The simulator's paints (never in the default prior) and KM mixtures of them, through the
+    scanner's H with 8 noisy observations each (0.3 % of white per observation), averaged."""
+    rng = np.random.default_rng(0)
+    cc = reflectance_set("colorchecker")
+    pairs = np.array([rng.choice(len(cc), 2, replace=False) for _ in range(200)])
+    mixes = km_mix(cc[pairs[:, 0]], cc[pairs[:, 1]], rng.uniform(0.25, 0.75, 200)[:, None])
+    sigma = 0.003 * 0.9 * H.sum(axis=1)
+    sets = {}
+    for name, truth in (("measured", np.vstack([cc, reflectance_set("colorchecker-ohta")])), ("km", mixes)):
+        rho = (truth @ H.T).T
+        rho = (rho[None] + sigma[None, :, None] * rng.standard_normal((8,) + rho.shape)).mean(axis=0)
+        sets[name] = (rho, truth)
+    return sets, sigma**2 / 8
+
+
+def _scores(H, held_out, method):
+    sets, noise = held_out
+    out = {}
+    for name, (rho, truth) in sets.items():
+        s = rf.estimate_reflectance(rho, H, method=method, noise=noise).T
+        out[name] = (rmse(s, truth).mean(), delta_e2000(s, truth).mean())
+    return out
+
+
+# thresholds that the previous default (adaptive-wiener-bounded: 0.0242 / 0.667 and 0.0194 / 0.680)
+# also met and the paper's plain Wiener estimate (0.0301 / 0.897 and 0.0235 / 0.840) does not
+HELD_OUT_LIMITS = {"measured": (0.0255, 0.72), "km": (0.0205, 0.72)}
+
+
+@pytest.mark.parametrize("method", [rf.DEFAULT_METHOD, "adaptive-wiener-bounded"])
+def test_default_accuracy_on_paints_the_prior_never_saw(H, held_out, method):
+    for name, (e, de) in _scores(H, held_out, method).items():
+        limit_rmse, limit_de = HELD_OUT_LIMITS[name]
+        assert e < limit_rmse and de < limit_de, (name, e, de)
+
+
+def test_default_is_no_less_accurate_than_the_previous_default(H, held_out):
+    new = _scores(H, held_out, rf.DEFAULT_METHOD)
+    old = _scores(H, held_out, "adaptive-wiener-bounded")
+    for name in new:
+        assert new[name][0] <= old[name][0] + 2e-4 and new[name][1] <= old[name][1] + 0.01, (name, new, old)
+
+
+def test_plain_wiener_misses_the_held_out_limits(H, held_out):
+    scores = _scores(H, held_out, "wiener-bounded")
+    assert all(scores[n][0] > HELD_OUT_LIMITS[n][0] for n in scores)  # the limits can fail
+
+
+# ------------------------------------------------------------------ local-wiener
+
+def _local_reference(rho, H, prior, noise):
+    """local-wiener written out per pixel in float64 from the index's cells (no batching, no float32)."""
+    observed = np.ones(H.shape[0], bool)
+    ix = rf._local_index(prior, H, observed, np.median(noise, axis=0))
+    Z = (prior.samples @ H.T) @ ix.L
+    C = prior.correlation
+    out = []
+    for r, nz in zip(rho, noise):
+        z = r @ ix.L
+        c = np.argmin(((ix.centres - z) ** 2).sum(axis=1))
+        cand = ix.candidates[c]
+        d2 = ((Z[cand] - z) ** 2).sum(axis=1)
+        w = np.maximum(np.expm1((ix.radius2[c] + ((z - ix.centres[c]) ** 2).sum() - d2) / (2 * ix.width2[c])), 0)
+        S = prior.samples[cand]
+        M = rf.LOCAL_BLEND * (S.T * w) @ S / w.sum() + (1 - rf.LOCAL_BLEND) * C
+        out.append(M @ H.T @ np.linalg.solve(H @ M @ H.T + np.diag(nz), r))
+    return np.array(out)
+
+
+def test_local_wiener_matches_its_definition_written_out(H):
+    rng = np.random.default_rng(7)
+    prior = default_prior()
+    truth = km_mix(*reflectance_set("colorchecker")[rng.integers(0, 24, (2, 40))], rng.uniform(0, 1, (40, 1)))
+    sigma2 = (0.003 * 0.9 * H.sum(axis=1)) ** 2 / rng.uniform(2, 8, (40, 1))  # per-pixel noise, as from counts
+    rho = truth @ H.T + np.sqrt(sigma2) * rng.standard_normal((40, 6))
+    fast = rf.local_wiener(rho, H, prior, sigma2)
+    np.testing.assert_allclose(fast, _local_reference(rho, H, prior, sigma2), atol=2e-5)
+
+
+def test_local_wiener_is_per_pixel_whatever_the_batch(H, small_prior, monkeypatch):
+    """Row order and the other rows (other cells, other chunks) do not change a pixel's estimate."""
+    rng = np.random.default_rng(8)
+    truth = km_mix(*reflectance_set("nist-cqs")[rng.integers(0, 15, (2, 3000))], rng.uniform(0, 1, (3000, 1)))
+    rho = truth @ H.T
+    noise = np.full_like(rho, 1e-4)
+    whole = rf.local_wiener(rho, H, small_prior, noise)
+    perm = rng.permutation(len(rho))
+    np.testing.assert_array_equal(rf.local_wiener(rho[perm], H, small_prior, noise), whole[perm])
+    for rows in (slice(0, 7), slice(5, 6)):  # a few pixels, one pixel
+        np.testing.assert_array_equal(rf.local_wiener(rho[rows], H, small_prior, noise[rows]), whole[rows])
+    monkeypatch.setattr(rf, "_CHUNK", 256)  # cells split across chunks
+    np.testing.assert_array_equal(rf.local_wiener(rho, H, small_prior, noise), whole)
+
+
+def test_local_wiener_far_from_the_prior_stays_finite(H):
+    prior = default_prior()
+    rho = reflectance_set("colorchecker")[:4] @ H.T
+    odd = np.vstack([rho, rho[0] * [300, 0.01, 5, 0.2, 400, 1], -30 * rho[1]])  # far from every sample
+    noise = np.full_like(odd, 1e-4)
+    s = rf.local_wiener(odd, H, prior, noise)
+    assert np.isfinite(s).all()
+    np.testing.assert_array_equal(s[:4], rf.local_wiener(rho, H, prior, noise[:4]))
+
+
+def test_dask_layer_shares_local_wiener_cells_between_tiles(H, small_prior):
+    """One set of cells per band pattern for the whole painting, not one per tile's noise statistics."""
+    _, aligned, valid, normal, light = scene(H)
+    noise = rf.noise_variance(aligned, valid, normal, light, 45.0)
+    prior = Prior(small_prior.samples, name="fresh")  # an empty cache
+    cube = da.from_array(aligned, chunks=(8, 2, 3, 3, 3))  # 5 x 4 tiles with different mixes of counts
+    rf.reflectance(cube, valid, normal, light, H, method="local-wiener-bounded", prior=prior,
+                   noise=noise).compute(scheduler="threads")
+    patterns = {k[2] for k in prior._cache if k[0] == "local"}
+    assert len(patterns) == 2  # all six bands, and the white lamp's alone (pixel 0, 0)
+    assert sum(1 for k in prior._cache if k[0] == "local") == 2
