@@ -553,8 +553,8 @@ def local_wiener(rho, H, prior: Prior, noise, *, level=None):
     nearest cell centre (``_local_index``), prior sample j gets the weight
     ``max(exp((r_c^2 + |z - c|^2 - |z - z_j|^2) / (2 h_c^2)) - 1, 0)``: a Gaussian of width h_c
     centred on the pixel, shifted to reach 0 on the surface of a ball of radius
-    ``sqrt(r_c^2 + |z - c|^2)`` around it (so ~``LOCAL_NEIGHBOURS`` samples, more for a pixel far
-    from its cell). The pixel's prior second moment is ``blend * sum_j w_j s_j s_j^T / sum_j w_j +
+    ``sqrt(r_c^2 + |z - c|^2)`` around it (about ``LOCAL_NEIGHBOURS`` samples where the prior is as
+    dense around the pixel as around the centre; fewer for a pixel far from every sample). The pixel's prior second moment is ``blend * sum_j w_j s_j s_j^T / sum_j w_j +
     (1 - blend) * C``, and its estimate the Wiener one with that moment and the pixel's own noise.
     Bands missing in a pixel drop out (the sub-matrix of H, with its own cells). ``level`` (B,):
     the noise variance that the metric and the cells are built for (default: the median of the
