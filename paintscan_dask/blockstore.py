@@ -61,30 +61,60 @@ def _write_block(block, *, archive: str, parts: tuple, block_info=None):
     info = block_info[0]
     region = tuple(slice(a, b) for a, b in info["array-location"])
     for variable, index in parts:
-        zarr.open_array(archive, path=variable, mode="r+")[_part_region(region, index)] = block[index]
-    for variable, _ in parts:  # only once every part is written
+        target = zarr.open_array(archive, path=variable, mode="r+")
+        target[_part_region(region, index)] = np.asarray(block[index]).astype(target.dtype, copy=False)
+    for variable, index in parts:  # only once every part is written
         done = zarr.open_array(archive, path=_marker_path(variable), mode="r+")
-        done[tuple(slice(i, i + 1) for i in info["chunk-location"])] = True
+        done[_part_region(tuple(slice(i, i + 1) for i in info["chunk-location"]), index)] = True
     return np.ones((1,) * block.ndim, dtype=bool)
 
 
-def _part_region(region: tuple, index) -> tuple:
-    """The target region of part ``index`` along axis 0 of a block at ``region``."""
-    if index == slice(None):
-        return region
-    if isinstance(index, int):
-        return region[1:]
-    return (slice(None),) + region[1:]  # axis 0 lies whole in the block
+def _part_index(index) -> tuple:
+    """``index`` as a tuple of ints and slices over the leading axes (a bare int or slice: axis 0)."""
+    index = index if isinstance(index, tuple) else (index,)
+    for item in index:
+        if not isinstance(item, (int, np.integer, slice)) or isinstance(item, bool):
+            raise TypeError(f"part index {index!r}: only ints and slices, one per leading axis")
+    return tuple(int(item) if isinstance(item, (int, np.integer)) else item for item in index)
 
 
-def _part_layout(source: da.Array, index) -> tuple[tuple, tuple]:
-    """Shape and chunks of part ``index`` along axis 0 of ``source``."""
-    if index == slice(None):
-        return tuple(source.shape), source.chunks
-    if isinstance(index, int):
-        return tuple(source.shape[1:]), source.chunks[1:]
-    n = len(range(*index.indices(source.shape[0])))
-    return (n,) + tuple(source.shape[1:]), ((n,),) + source.chunks[1:]
+def _part_region(region: tuple, index: tuple) -> tuple:
+    """The target region of part ``index`` of a block at ``region`` (slices of the source).
+
+    An axis indexed by ``slice(None)`` (or not indexed) keeps the block's region; any other
+    slice of an axis that lies whole in the block covers the part's whole axis; an int drops it.
+    """
+    out = []
+    for axis, where in enumerate(region):
+        item = index[axis] if axis < len(index) else slice(None)
+        if item == slice(None):
+            out.append(where)
+        elif isinstance(item, slice):
+            out.append(slice(None))
+    return tuple(out)
+
+
+def _part_layout(source: da.Array, index: tuple) -> tuple[tuple, tuple]:
+    """Shape and chunks of part ``index`` of ``source``; refuses an index cutting through chunks."""
+    if len(index) > source.ndim:
+        raise IndexError(f"part index {index!r} has more entries than the source's {source.ndim} axes")
+    shape, chunks = [], []
+    for axis, (size, sizes) in enumerate(zip(source.shape, source.chunks)):
+        item = index[axis] if axis < len(index) else slice(None)
+        if item == slice(None):
+            shape.append(size)
+            chunks.append(sizes)
+            continue
+        if len(sizes) != 1:
+            raise ValueError(f"part index {index!r} indexes axis {axis}, which spans {len(sizes)} chunks "
+                             f"of the source; an indexed axis must lie whole in one chunk")
+        if isinstance(item, slice):
+            n = len(range(*item.indices(size)))
+            shape.append(n)
+            chunks.append((n,))
+        elif not -size <= item < size:
+            raise IndexError(f"part index {index!r}: {item} is out of range for axis {axis} of {size}")
+    return tuple(shape), tuple(chunks)
 
 
 def store_blocks(source: da.Array, archive, name: str, *, progress=None) -> int:
@@ -108,23 +138,36 @@ def store_blocks(source: da.Array, archive, name: str, *, progress=None) -> int:
 
 
 def store_parts(source: da.Array, archive, parts: dict, *, progress=None) -> int:
-    """Like ``store_blocks``, writing parts of each block along axis 0 to several variables.
+    """Like ``store_blocks``, writing parts of each computed block to several variables.
 
-    ``parts`` maps a variable to an index along axis 0 of ``source``: ``slice(None)``
-    (the whole block), a slice, or an int (that axis dropped). One computation
-    of a block feeds every part, e.g. ``{"normal": slice(0, 3), "albedo": 3}``.
+    ``parts`` maps a variable to an index applied to each block of ``source``: an int,
+    a slice, or a tuple of them over the leading axes (missing trailing axes whole).
+    ``slice(None)`` keeps an axis as it is chunked; any other slice or an int indexes
+    it, and an indexed axis must lie whole in one chunk of ``source`` (an int drops
+    the axis). Each part is cast to its variable's dtype. One computation of a block
+    feeds every part, e.g. ``{"normal": slice(0, 3), "albedo": 3}`` or
+    ``{"aligned": (slice(None), slice(None), slice(0, 3)), "saturated": (slice(None), slice(None), 3)}``.
+
+    Each variable's progress markers have the shape of its own block grid; a block's
+    markers of every variable are set only once all its parts are written, and a block
+    is recomputed unless every variable marks it finished.
     """
     archive = str(Path(archive).resolve())  # workers of a cluster may start elsewhere
-    if len(parts) > 1 and (source.numblocks[0] != 1 or slice(None) in parts.values()):
-        raise ValueError("several parts need a source kept in one chunk along axis 0, each part a piece of it")
+    parts = {variable: _part_index(index) for variable, index in parts.items()}
+    grids = {}
     for variable, index in parts.items():
         target = zarr.open_array(archive, path=variable, mode="r")
         shape, chunks = _part_layout(source, index)
         if shape != tuple(target.shape):
             raise ValueError(f"{variable}: source shape {shape} differs from the archive's {target.shape}")
         check_alignment(chunks, target)
-    done = np.logical_and.reduce([finished_blocks(archive, variable, source.numblocks) for variable in parts])
-    written = da.map_blocks(_write_block, source, archive=archive, parts=tuple(parts.items()), dtype=bool, chunks=tuple((1,) * n for n in source.numblocks),
+        grids[variable] = tuple(len(sizes) for sizes in chunks)
+    done = np.ones(source.numblocks, dtype=bool)
+    for variable in parts:
+        # indexed axes hold one block: the part's grid is the source's without some axes of length 1
+        done &= finished_blocks(archive, variable, grids[variable]).reshape(source.numblocks)
+    written = da.map_blocks(_write_block, source, archive=archive, parts=tuple(parts.items()), dtype=bool,
+                            chunks=tuple((1,) * n for n in source.numblocks),
                             meta=np.empty((0,) * source.ndim, dtype=bool))
     tasks = written.to_delayed()
     todo = [tasks[index] for index in zip(*np.nonzero(~done))]

@@ -23,7 +23,7 @@ import zarr
 from scipy import ndimage
 
 from . import archive as archive_io
-from .blockstore import store_blocks
+from .blockstore import store_parts
 from .instrument import response_matrix, white_signal
 
 FULL_SCALE = 65535
@@ -173,7 +173,12 @@ def _block_function(archive, affines, signal, scan_shape, kernel, dtype, what):
                                   scan_shape, kernel=kernel)
             rhos.append(rho)
             sats.append(sat)
-        return np.stack(rhos).astype(dtype) if what == "aligned" else np.stack(sats)
+        if what == "aligned":
+            return np.stack(rhos).astype(dtype)
+        if what == "saturated":
+            return np.stack(sats)
+        # "warped": both in one cube, saturation (exactly 0 or 1) as channel 3
+        return np.concatenate([np.stack(rhos), np.stack(sats)[:, :, None]], axis=2).astype(dtype)
     return block
 
 
@@ -184,8 +189,9 @@ def _cube(archive, what, kernel, chunk, dtype):
         raise ValueError(f"dtype {dtype!r}: choose one of {', '.join(DTYPES)}")
     spatial = (tuple(min(chunk, rows - r) for r in range(0, rows, chunk)),
                tuple(min(chunk, cols - c) for c in range(0, cols, chunk)))
-    lead = ((n_dir,), (n_lamp,), (3,)) if what == "aligned" else ((n_dir,), (n_lamp,))
-    out_dtype = np.dtype(dtype) if what == "aligned" else np.dtype(bool)
+    lead = {"aligned": ((n_dir,), (n_lamp,), (3,)), "saturated": ((n_dir,), (n_lamp,)),
+            "warped": ((n_dir,), (n_lamp,), (4,))}[what]
+    out_dtype = np.dtype(bool) if what == "saturated" else np.dtype(dtype)
     name = f"{what}-{da.core.tokenize(archive, affines, signal, kernel, chunk, dtype)}"
     return da.map_blocks(_block_function(archive, affines, signal, (rows, cols), kernel, dtype, what),
                          chunks=lead + spatial, dtype=out_dtype, name=name,
@@ -220,7 +226,11 @@ def saturated_cube(archive, *, kernel="cubic", chunk=DEFAULT_CHUNK) -> da.Array:
 
 def warp(scanset, archive, *, progress=None, kernel: str = "cubic", chunk: int = DEFAULT_CHUNK,
          dtype: str = "float32") -> None:
-    """Stage ``warp``: store ``aligned`` and ``saturated`` (painting frame), block by block, resumably."""
+    """Stage ``warp``: store ``aligned`` and ``saturated`` (painting frame), block by block, resumably.
+
+    Each block is resampled once: a cube of both (``saturated`` as a fourth channel of
+    ``aligned``'s dtype) feeds the two variables through ``store_parts``.
+    """
     check_kernel(kernel)
     aligned = aligned_cube(archive, kernel=kernel, chunk=chunk, dtype=dtype)
     saturated = saturated_cube(archive, kernel=kernel, chunk=chunk)
@@ -232,8 +242,9 @@ def warp(scanset, archive, *, progress=None, kernel: str = "cubic", chunk: int =
                       {"units": "1", "long_name": "the warp touched a scan pixel at full scale"}),
     })
     archive_io.declare(archive, template, {"aligned": aligned.chunksize, "saturated": saturated.chunksize})
-    store_blocks(aligned, archive, "aligned", progress=progress)
-    store_blocks(saturated, archive, "saturated", progress=progress)
+    both = _cube(archive, "warped", kernel, chunk, dtype)
+    store_parts(both, archive, {"aligned": (slice(None), slice(None), slice(0, 3)),
+                                "saturated": (slice(None), slice(None), 3)}, progress=progress)
 
 
 def to_painting_frame(mask, affine, shape):

@@ -202,3 +202,40 @@ def test_store_parts_writes_pieces_of_each_block_once(tmp_path):
     assert store_parts(source, archive, {"vector": slice(0, 3), "scalar": 3}) == 0
     with pytest.raises(ValueError, match="do not align"):
         store_parts(da.from_array(values, chunks=(4, 10, 40)), archive, {"vector": slice(0, 3), "scalar": 3})
+
+
+def test_store_parts_index_tuples_cut_inner_axes_and_resume_per_block(tmp_path):
+    import dask.array as da
+    import zarr
+
+    from paintscan_dask.blockstore import store_parts
+
+    archive = tmp_path / "tuples.zarr"
+    zarr.open_group(str(archive), mode="w")
+    zarr.create_array(str(archive), name="cube", shape=(2, 3, 50, 40), chunks=(2, 3, 16, 16), dtype="f4")
+    zarr.create_array(str(archive), name="flag", shape=(2, 50, 40), chunks=(2, 16, 16), dtype=bool)
+    values = np.random.default_rng(1).random((2, 4, 50, 40)).astype("f4")
+    values[:, 3] = values[:, 3] > 0.5  # a flag carried as 0 / 1 in the float cube
+    source = da.from_array(values, chunks=(2, 4, 16, 32))  # axis 0 whole, axis 1 whole, 4 x 2 spatial blocks
+    parts = {"cube": (slice(None), slice(0, 3)), "flag": (slice(None), 3)}
+    assert store_parts(source, archive, parts) == 4 * 2
+    np.testing.assert_array_equal(zarr.open_array(str(archive), path="cube")[...], values[:, :3])
+    flag = zarr.open_array(str(archive), path="flag")
+    assert flag.dtype == bool
+    np.testing.assert_array_equal(flag[...], values[:, 3] > 0.5)
+    # each variable's markers follow its own block grid (the int-indexed axis dropped)
+    progress = zarr.open_group(str(archive), mode="r")["paintscan_progress"]
+    assert progress["cube"].shape == (1, 1, 4, 2) and progress["flag"].shape == (1, 4, 2)
+    assert store_parts(source, archive, parts) == 0
+    # a block unfinished in one variable only is recomputed, and both variables get it again
+    zarr.open_array(str(archive), path="paintscan_progress/flag", mode="r+")[0, 2, 1] = False
+    zarr.open_array(str(archive), path="cube", mode="r+")[:, :, 32:48, 32:40] = -1
+    flag[:, 32:48, 32:40] = False
+    assert store_parts(source, archive, parts) == 1
+    np.testing.assert_array_equal(zarr.open_array(str(archive), path="cube")[...], values[:, :3])
+    np.testing.assert_array_equal(flag[...], values[:, 3] > 0.5)
+    # an indexed axis must lie whole in one chunk of the source; slice(None) may be chunked
+    with pytest.raises(ValueError, match="must lie whole in one chunk"):
+        store_parts(source.rechunk({1: 2}), archive, parts)
+    with pytest.raises(IndexError, match="out of range"):
+        store_parts(source, archive, {"flag": (slice(None), 4)})

@@ -132,3 +132,27 @@ def test_uncovered_block_is_all_nan():
     rho, sat = warp_block(None, None, signal(), placement_affine(0, (5000, 0), (0, 0)), slice(0, 10), slice(0, 10),
                           (100, 100))
     assert np.isnan(rho).all() and not sat.any()
+
+
+def test_warp_stage_stores_the_lazy_cubes_bit_for_bit_from_one_resampling(rotated_archive, monkeypatch):
+    from paintscan_dask import warp as warp_module
+
+    archive, _, _ = rotated_archive
+    calls = []
+    real = warp_module.warp_block
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(warp_module, "warp_block", counting)
+    warp_module.warp(None, archive, chunk=64)  # 200 x 170: 4 x 3 blocks, 2 directions
+    assert len(calls) == 4 * 3 * 2  # each block resampled once, not once per variable
+    monkeypatch.setattr(warp_module, "warp_block", real)
+    group = zarr.open_group(archive, mode="r")
+    aligned, saturated = group["aligned"], group["saturated"]
+    assert aligned.dtype == np.float32 and saturated.dtype == bool
+    assert aligned.chunks == (2, 2, 3, 64, 64) and saturated.chunks == (2, 2, 64, 64)
+    np.testing.assert_array_equal(aligned[...], aligned_cube(archive, chunk=64).compute())
+    np.testing.assert_array_equal(saturated[...], saturated_cube(archive, chunk=64).compute())
+    assert saturated[...].any()
