@@ -1,6 +1,6 @@
 """Held-out evaluation and timing of the reflectance estimators (run by hand, ~1 min on 2 cores).
 
-Every estimator of ``reflectance.METHODS`` is scored on test spectra that its prior never saw:
+Every estimator of ``wiener.METHODS`` is scored on test spectra that its prior never saw:
 
 - **development splits** (used to choose the default method and its constants): prior from one
   family of the default prior's own sets, test on the other family;
@@ -50,6 +50,7 @@ import time
 import numpy as np
 
 from paintscan_dask import reflectance as rf
+from paintscan_dask import spectro, wiener
 from paintscan_dask.colour_preview import delta_e2000, rmse
 from paintscan_dask.conventions import WAVELENGTHS, painting_light_vector
 from paintscan_dask.instrument import response_matrix, responses_from_parts
@@ -114,9 +115,10 @@ def evaluate(prior, tests, H, methods, rng, *, calibration_error=0.0, noise_seed
             rho, count = rf.combine_observations(aligned, valid, None, light, 45.0)
             sigma2 = rf.noise_variance(aligned, valid, None, light, 45.0)
             for method in methods:
-                rf.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)  # warm caches
+                # warm caches
+                wiener.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
                 t0 = time.perf_counter()
-                est = rf.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
+                est = wiener.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
                 dt = time.perf_counter() - t0
                 est = est[:, 0].T  # (n, 61)
                 e_list, de_list, total = errors[method]
@@ -147,14 +149,14 @@ def time_methods(rho, count, sigma2, H, prior, methods, repeats, truth=None):
     rho = np.asarray(rho, dtype=np.float32)
     n = rho.shape[1]
     for method in methods:  # untimed: builds the cached indexes (local-wiener, adaptive-wiener)
-        rf.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
+        wiener.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
     wall = {m: [] for m in methods}
     cpu = {m: [] for m in methods}
     est = {}
     for _ in range(repeats):
         for method in methods:
             t0, c0 = time.perf_counter(), time.process_time()
-            est[method] = rf.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
+            est[method] = wiener.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
             wall[method].append(time.perf_counter() - t0)
             cpu[method].append(time.process_time() - c0)
     rows = []
@@ -243,7 +245,7 @@ def evaluate_painting(size, seed, geometry, methods, radius_mm, workdir=None, ti
             t0 = time.perf_counter()
             refl = rf.reflectance(cube, valid, normal, light, H, method=method, noise=sigma2).compute()
             dt = time.perf_counter() - t0
-            res = rf.spectro_point_errors(refl, ss.spectro_xy_mm, ss.spectro, pitch_mm=ss.pixel_pitch_mm,
+            res = spectro.spectro_point_errors(refl, ss.spectro_xy_mm, ss.spectro, pitch_mm=ss.pixel_pitch_mm,
                                           radius_mm=radius_mm)
             label = method + (" (shading-corrected)" if normal is not None else " (plain direction average)")
             rows.append((f"sim {size} seed {seed} {geometry}", label, int(np.isfinite(res.rmse).sum()),
@@ -258,7 +260,7 @@ def main(argv=None):
     parser.add_argument("--calibration-error", type=float, default=0.0)
     parser.add_argument("--noise-seeds", type=int, default=1,
                         help="observe every test set this many times (independent noise); scores over all")
-    parser.add_argument("--methods", nargs="*", default=list(rf.METHODS))
+    parser.add_argument("--methods", nargs="*", default=list(wiener.METHODS))
     parser.add_argument("--skip-dev", action="store_true")
     parser.add_argument("--skip-test", action="store_true")
     parser.add_argument("--painting", nargs=3, metavar=("SIZE", "SEED", "GEOMETRY"))

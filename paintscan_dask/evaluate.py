@@ -15,7 +15,7 @@ import xarray as xr
 from scipy import ndimage
 
 from .normals import angle_between_deg
-from .reflectance import spectro_point_errors
+from .spectro import spectro_point_errors
 
 LID_PAINT = 0
 """Paint index of the bed's lid in the simulator's truth: not part of the painting."""

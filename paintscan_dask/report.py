@@ -74,7 +74,7 @@ def _fmt(value) -> str:
 def _sections(ds: xr.Dataset, truth: xr.Dataset | None) -> list[str]:
     from .height import plot_height
     from .normals import normal_map_rgb
-    from .reflectance import plot_spectro_points
+    from .spectro import plot_spectro_points
 
     out = []
     stages = ds.attrs.get("paintscan_stages", {})

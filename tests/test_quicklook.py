@@ -16,7 +16,7 @@ from paintscan_dask import open_archive
 from paintscan_dask.errors import PaintscanError
 from paintscan_dask.ingest import FULL_SCALE, binned_length
 from paintscan_dask.pipeline import Workflow, load_workflow, run
-from paintscan_dask.reflectance import sample_discs
+from paintscan_dask.spectro import sample_discs
 
 from conftest import DIRECTIONS, LAMPS, make_scanset, paintscan_command
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from paintscan_dask import reflectance as rf
+from paintscan_dask import spectro, wiener
 from paintscan_dask.colour_preview import delta_e2000, rmse
 from paintscan_dask.conventions import WAVELENGTHS, painting_light_vector
 from paintscan_dask.errors import PaintscanError
@@ -127,35 +128,35 @@ def test_noise_variance_without_repeats_is_nan():
 def test_wiener_without_noise_reproduces_rho_exactly(H, small_prior):
     rng = np.random.default_rng(2)
     rho = rng.uniform(0.2, 1.0, (6, 5)) * H.sum(axis=1)[:, None]
-    s = rf.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=0.0)
+    s = wiener.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=0.0)
     np.testing.assert_allclose(H @ s, rho, rtol=1e-9)
 
 
-@pytest.mark.parametrize("method", list(rf.METHODS))
+@pytest.mark.parametrize("method", list(wiener.METHODS))
 def test_a_spectrum_in_the_span_of_the_prior_is_recovered(H, method):
     basis = reflectance_set("cie1995-tcs")[:4]
     prior = Prior(basis, name="four")
     s_true = np.array([0.3, 0.2, 0.3, 0.2]) @ basis  # convex: in the span and the affine hull
-    s = rf.estimate_reflectance(H @ s_true, H, method=method, prior=prior, noise=1e-10)
+    s = wiener.estimate_reflectance(H @ s_true, H, method=method, prior=prior, noise=1e-10)
     np.testing.assert_allclose(s, s_true, atol=1e-4)
 
 
-@pytest.mark.parametrize("method", list(rf.METHODS))
+@pytest.mark.parametrize("method", list(wiener.METHODS))
 def test_measured_spectra_are_estimated_closely_through_the_scanner(H, small_prior, method):
     truth = reflectance_set("nist-cqs")  # not in the prior
-    s = rf.estimate_reflectance((truth @ H.T).T, H, method=method, prior=small_prior, noise=1e-6)
+    s = wiener.estimate_reflectance((truth @ H.T).T, H, method=method, prior=small_prior, noise=1e-6)
     assert np.sqrt(np.mean((s.T - truth) ** 2, axis=1)).mean() < 0.06
 
 
-@pytest.mark.parametrize("method", list(rf.METHODS))
+@pytest.mark.parametrize("method", list(wiener.METHODS))
 def test_nan_in_nan_out_dtype_and_dims_kept(H, small_prior, method):
     rho = np.tile((reflectance_set("nist-cqs")[:6] @ H.T).T[:, :, None], (1, 1, 2)).astype(np.float32)
     rho[:, 1, 1] = np.nan
-    s = rf.estimate_reflectance(rho, H, method=method, prior=small_prior, noise=1e-4)
+    s = wiener.estimate_reflectance(rho, H, method=method, prior=small_prior, noise=1e-4)
     assert s.shape == (N_WL, 6, 2) and s.dtype == np.float32
     assert np.all(np.isnan(s[:, 1, 1]))
     assert np.isfinite(np.delete(s.reshape(N_WL, -1), 3, axis=1)).all()
-    s64 = rf.estimate_reflectance(rho.astype(np.float64), H, method=method, prior=small_prior, noise=1e-4)
+    s64 = wiener.estimate_reflectance(rho.astype(np.float64), H, method=method, prior=small_prior, noise=1e-4)
     assert s64.dtype == np.float64
 
 
@@ -166,12 +167,12 @@ def test_lamp_fallback_uses_the_other_lamps_three_bands(H, small_prior, method):
     partial = rho.copy()
     partial[3:, 0] = np.nan  # no blue observation
     partial[:3, 1] = np.nan  # no white observation
-    s = rf.estimate_reflectance(partial, H, method=method, prior=small_prior, noise=1e-4)
+    s = wiener.estimate_reflectance(partial, H, method=method, prior=small_prior, noise=1e-4)
     for pixel, bands in ((0, slice(0, 3)), (1, slice(3, 6))):
-        alone = rf.estimate_reflectance(rho[bands, pixel], H[bands], method=method, prior=small_prior,
+        alone = wiener.estimate_reflectance(rho[bands, pixel], H[bands], method=method, prior=small_prior,
                                         noise=1e-4)
         np.testing.assert_allclose(s[:, pixel], alone, rtol=1e-7, atol=1e-9)
-    full = rf.estimate_reflectance(rho[:, 2], H, method=method, prior=small_prior, noise=1e-4)
+    full = wiener.estimate_reflectance(rho[:, 2], H, method=method, prior=small_prior, noise=1e-4)
     np.testing.assert_allclose(s[:, 2], full, rtol=1e-7, atol=1e-9)
 
 
@@ -180,7 +181,7 @@ def test_plain_wiener_matches_eq6_written_out(H, small_prior):
     sigma2 = np.array([1e-3, 2e-3, 1e-3, 5e-4, 1e-3, 3e-3])
     C = small_prior.correlation
     expected = C @ H.T @ np.linalg.solve(H @ C @ H.T + np.diag(sigma2), rho)
-    s = rf.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2)
+    s = wiener.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2)
     np.testing.assert_allclose(s, expected, rtol=1e-10)
 
 
@@ -188,41 +189,41 @@ def test_count_divides_the_noise(H, small_prior):
     rho = (reflectance_set("nist-cqs")[:2] @ H.T).T
     sigma2 = np.full(6, 0.05)
     count = np.array([[8.0, 3.0], [5.0, 1.0]])
-    s = rf.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2, count=count)
+    s = wiener.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2, count=count)
     for p in range(2):
         per_band = sigma2 / np.repeat(count[:, p], 3)
-        alone = rf.estimate_reflectance(rho[:, p], H, method="wiener", prior=small_prior, noise=per_band)
+        alone = wiener.estimate_reflectance(rho[:, p], H, method="wiener", prior=small_prior, noise=per_band)
         np.testing.assert_allclose(s[:, p], alone, rtol=1e-10)
     # count 0 for a lamp is the fallback to the other lamp
-    s0 = rf.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2,
+    s0 = wiener.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2,
                                  count=np.array([[8.0, 8.0], [0.0, 8.0]]))
-    alone = rf.estimate_reflectance(rho[:3, 0], H[:3], method="wiener", prior=small_prior, noise=sigma2[:3] / 8)
+    alone = wiener.estimate_reflectance(rho[:3, 0], H[:3], method="wiener", prior=small_prior, noise=sigma2[:3] / 8)
     np.testing.assert_allclose(s0[:, 0], alone, rtol=1e-10)
 
 
 def test_bounded_methods_stay_in_0_1(H, small_prior):
     rho = np.array([[3.0, 0.01, 2.0, 0.0, 4.0, 0.2]]).T * H.sum(axis=1)[:, None] / 3
     for method in ("wiener-bounded", "centred-wiener-bounded", "adaptive-wiener-bounded", "local-wiener-bounded"):
-        s = rf.estimate_reflectance(rho, H, method=method, prior=small_prior, noise=1e-4)
+        s = wiener.estimate_reflectance(rho, H, method=method, prior=small_prior, noise=1e-4)
         assert s.min() >= 0 and s.max() <= 1
 
 
 def test_registry_refuses_an_unknown_method_listing_the_valid_ones(H):
     with pytest.raises(PaintscanError, match="unknown reflectance method 'wienner'.*wiener.*adaptive-wiener"):
-        rf.estimate_reflectance(np.ones(6), H, method="wienner", noise=0.0)
+        wiener.estimate_reflectance(np.ones(6), H, method="wienner", noise=0.0)
 
 
 def test_bad_noise_and_shapes_are_refused(H):
     with pytest.raises(PaintscanError, match="noise"):
-        rf.estimate_reflectance(np.ones(6), H, noise=None)
+        wiener.estimate_reflectance(np.ones(6), H, noise=None)
     with pytest.raises(PaintscanError, match="noise"):
-        rf.estimate_reflectance(np.ones(6), H, noise=-1.0)
+        wiener.estimate_reflectance(np.ones(6), H, noise=-1.0)
     with pytest.raises(PaintscanError, match="noise"):
-        rf.estimate_reflectance(np.ones(6), H, noise=np.ones(4))
+        wiener.estimate_reflectance(np.ones(6), H, noise=np.ones(4))
     with pytest.raises(PaintscanError, match="H must be"):
-        rf.estimate_reflectance(np.ones(5), H, noise=0.0)
+        wiener.estimate_reflectance(np.ones(5), H, noise=0.0)
     with pytest.raises(TypeError):
-        rf.estimate_reflectance(np.ones(6), H, noise=0.0, sigma=3)
+        wiener.estimate_reflectance(np.ones(6), H, noise=0.0, sigma=3)
 
 
 # ------------------------------------------------------------------ priors
@@ -331,21 +332,21 @@ def test_spectro_point_errors_sample_discs_in_the_painting_frame():
     refl[:, 30:, 45:] = np.nan  # an uncovered corner
     xy = np.array([[1.0, 2.0], [4.5, 1.0], [5.5, 3.5], [100.0, 100.0]])  # (x_mm, y_mm)
     measured = np.stack([left, right, right, right])
-    result = rf.spectro_point_errors(da.from_array(refl, chunks=(N_WL, 20, 20)), xy, measured,
+    result = spectro.spectro_point_errors(da.from_array(refl, chunks=(N_WL, 20, 20)), xy, measured,
                                      pitch_mm=pitch, radius_mm=0.5)
     np.testing.assert_allclose(result.rmse[:2], 0.0, atol=1e-12)
     np.testing.assert_allclose(result.de2000[:2], 0.0, atol=1e-9)
     assert np.isnan(result.rmse[2]) and np.isnan(result.rmse[3])  # uncovered, off the painting
     assert result.mean_rmse == pytest.approx(0.0, abs=1e-12)
     # a disc straddling the edge averages both paints
-    mixed = rf.sample_discs(refl, [[3.0, 1.0]], pitch_mm=pitch, radius_mm=0.5)[0]
+    mixed = spectro.sample_discs(refl, [[3.0, 1.0]], pitch_mm=pitch, radius_mm=0.5)[0]
     assert np.all(mixed >= np.minimum(left, right) - 1e-12) and np.all(mixed <= np.maximum(left, right) + 1e-12)
 
 
 def test_plot_spectro_points_draws_a_panel_per_point():
     s = reflectance_set("nist-cqs")[:7]
-    comparison = rf.SpectroComparison(np.zeros((7, 2)), s * 0.95, s, np.full(7, 0.01), np.full(7, 0.5))
-    fig = rf.plot_spectro_points(comparison, columns=4)
+    comparison = spectro.SpectroComparison(np.zeros((7, 2)), s * 0.95, s, np.full(7, 0.01), np.full(7, 0.5))
+    fig = spectro.plot_spectro_points(comparison, columns=4)
     panels = [ax for ax in fig.axes if ax.axison]
     assert len(panels) == 7 and len(fig.axes) == 8
     assert len(panels[0].lines) == 2
@@ -384,7 +385,7 @@ def _scores(H, held_out, method):
     sets, noise = held_out
     out = {}
     for name, (rho, truth) in sets.items():
-        s = rf.estimate_reflectance(rho, H, method=method, noise=noise).T
+        s = wiener.estimate_reflectance(rho, H, method=method, noise=noise).T
         out[name] = (rmse(s, truth).mean(), delta_e2000(s, truth).mean())
     return out
 
@@ -394,7 +395,7 @@ def _scores(H, held_out, method):
 HELD_OUT_LIMITS = {"measured": (0.0255, 0.72), "km": (0.0205, 0.72)}
 
 
-@pytest.mark.parametrize("method", [rf.DEFAULT_METHOD, "adaptive-wiener-bounded"])
+@pytest.mark.parametrize("method", [wiener.DEFAULT_METHOD, "adaptive-wiener-bounded"])
 def test_default_accuracy_on_paints_the_prior_never_saw(H, held_out, method):
     for name, (e, de) in _scores(H, held_out, method).items():
         limit_rmse, limit_de = HELD_OUT_LIMITS[name]
@@ -402,7 +403,7 @@ def test_default_accuracy_on_paints_the_prior_never_saw(H, held_out, method):
 
 
 def test_default_is_no_less_accurate_than_the_previous_default(H, held_out):
-    new = _scores(H, held_out, rf.DEFAULT_METHOD)
+    new = _scores(H, held_out, wiener.DEFAULT_METHOD)
     old = _scores(H, held_out, "adaptive-wiener-bounded")
     for name in new:
         assert new[name][0] <= old[name][0] + 2e-4 and new[name][1] <= old[name][1] + 0.01, (name, new, old)
@@ -418,7 +419,7 @@ def test_plain_wiener_misses_the_held_out_limits(H, held_out):
 def _local_reference(rho, H, prior, noise):
     """local-wiener written out per pixel in float64 from the index's cells (no batching, no float32)."""
     observed = np.ones(H.shape[0], bool)
-    ix = rf._local_index(prior, H, observed, np.median(noise, axis=0))
+    ix = wiener._local_index(prior, H, observed, np.median(noise, axis=0))
     Z = (prior.samples @ H.T) @ ix.L
     C = prior.correlation
     out = []
@@ -429,7 +430,7 @@ def _local_reference(rho, H, prior, noise):
         d2 = ((Z[cand] - z) ** 2).sum(axis=1)
         w = np.maximum(np.expm1((ix.radius2[c] + ((z - ix.centres[c]) ** 2).sum() - d2) / (2 * ix.width2[c])), 0)
         S = prior.samples[cand]
-        M = rf.LOCAL_BLEND * (S.T * w) @ S / w.sum() + (1 - rf.LOCAL_BLEND) * C
+        M = wiener.LOCAL_BLEND * (S.T * w) @ S / w.sum() + (1 - wiener.LOCAL_BLEND) * C
         out.append(M @ H.T @ np.linalg.solve(H @ M @ H.T + np.diag(nz), r))
     return np.array(out)
 
@@ -440,7 +441,7 @@ def test_local_wiener_matches_its_definition_written_out(H):
     truth = km_mix(*reflectance_set("colorchecker")[rng.integers(0, 24, (2, 40))], rng.uniform(0, 1, (40, 1)))
     sigma2 = (0.003 * 0.9 * H.sum(axis=1)) ** 2 / rng.uniform(2, 8, (40, 1))  # per-pixel noise, as from counts
     rho = truth @ H.T + np.sqrt(sigma2) * rng.standard_normal((40, 6))
-    fast = rf.local_wiener(rho, H, prior, sigma2)
+    fast = wiener.local_wiener(rho, H, prior, sigma2)
     np.testing.assert_allclose(fast, _local_reference(rho, H, prior, sigma2), atol=2e-5)
 
 
@@ -450,13 +451,13 @@ def test_local_wiener_is_per_pixel_whatever_the_batch(H, small_prior, monkeypatc
     truth = km_mix(*reflectance_set("nist-cqs")[rng.integers(0, 15, (2, 3000))], rng.uniform(0, 1, (3000, 1)))
     rho = truth @ H.T
     noise = np.full_like(rho, 1e-4)
-    whole = rf.local_wiener(rho, H, small_prior, noise)
+    whole = wiener.local_wiener(rho, H, small_prior, noise)
     perm = rng.permutation(len(rho))
-    np.testing.assert_array_equal(rf.local_wiener(rho[perm], H, small_prior, noise), whole[perm])
+    np.testing.assert_array_equal(wiener.local_wiener(rho[perm], H, small_prior, noise), whole[perm])
     for rows in (slice(0, 7), slice(5, 6)):  # a few pixels, one pixel
-        np.testing.assert_array_equal(rf.local_wiener(rho[rows], H, small_prior, noise[rows]), whole[rows])
-    monkeypatch.setattr(rf, "_CHUNK", 256)  # cells split across chunks
-    np.testing.assert_array_equal(rf.local_wiener(rho, H, small_prior, noise), whole)
+        np.testing.assert_array_equal(wiener.local_wiener(rho[rows], H, small_prior, noise[rows]), whole[rows])
+    monkeypatch.setattr(wiener, "_CHUNK", 256)  # cells split across chunks
+    np.testing.assert_array_equal(wiener.local_wiener(rho, H, small_prior, noise), whole)
 
 
 def test_local_wiener_far_from_the_prior_stays_finite(H):
@@ -464,9 +465,9 @@ def test_local_wiener_far_from_the_prior_stays_finite(H):
     rho = reflectance_set("colorchecker")[:4] @ H.T
     odd = np.vstack([rho, rho[0] * [300, 0.01, 5, 0.2, 400, 1], -30 * rho[1]])  # far from every sample
     noise = np.full_like(odd, 1e-4)
-    s = rf.local_wiener(odd, H, prior, noise)
+    s = wiener.local_wiener(odd, H, prior, noise)
     assert np.isfinite(s).all()
-    np.testing.assert_array_equal(s[:4], rf.local_wiener(rho, H, prior, noise[:4]))
+    np.testing.assert_array_equal(s[:4], wiener.local_wiener(rho, H, prior, noise[:4]))
 
 
 def test_dask_layer_shares_local_wiener_cells_between_tiles(H, small_prior):

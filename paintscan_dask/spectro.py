@@ -1,0 +1,125 @@
+"""Report helpers: an estimate against the spectro-radiometer readings at the spectro points.
+
+``spectro_point_errors`` samples an estimate at the spectro points (``sample_discs``: the mean
+over a disc around each) and scores it (RMSE, CIE DE2000); ``plot_spectro_points`` draws the
+paper's Fig. 8.
+
+References
+----------
+Tominaga, S. et al., "Estimation of surface properties for art paintings using a six-band
+scanner" (the seed paper), Fig. 8.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .conventions import WAVELENGTHS
+from .errors import PaintscanError
+
+
+@dataclass(frozen=True)
+class SpectroComparison:
+    """An estimate sampled at the spectro points and its errors (``spectro_point_errors``)."""
+
+    xy_mm: np.ndarray  # (n, 2)
+    estimate: np.ndarray  # (n, 61), NaN where the disc has no estimate
+    measured: np.ndarray  # (n, 61)
+    rmse: np.ndarray  # (n,)
+    de2000: np.ndarray  # (n,)
+
+    @property
+    def mean_rmse(self) -> float:
+        return float(np.nanmean(self.rmse))
+
+    @property
+    def mean_de2000(self) -> float:
+        return float(np.nanmean(self.de2000))
+
+
+def sample_discs(reflectance_array, xy_mm, *, pitch_mm, radius_mm=0.5) -> np.ndarray:
+    """Mean spectrum (n, 61) of the pixels within ``radius_mm`` of each point (x_mm, y_mm).
+
+    Pixel (r, c) is at ``x = c * pitch``, ``y = r * pitch`` (painting frame). Works on numpy,
+    dask or xarray (wavelength, y, x) arrays; only each disc's window is read. NaN pixels are
+    left out; a disc with none gives NaN (also for points off the painting).
+    """
+    data = reflectance_array.data if hasattr(reflectance_array, "dims") else reflectance_array  # xarray
+    _, rows, cols = data.shape
+    out = np.full((len(xy_mm), data.shape[0]), np.nan)
+    rad_px = radius_mm / pitch_mm
+    for i, (x, y) in enumerate(np.asarray(xy_mm, dtype=np.float64)):
+        c, r = x / pitch_mm, y / pitch_mm
+        r0, r1 = max(int(np.floor(r - rad_px)), 0), min(int(np.ceil(r + rad_px)) + 1, rows)
+        c0, c1 = max(int(np.floor(c - rad_px)), 0), min(int(np.ceil(c + rad_px)) + 1, cols)
+        if r0 >= r1 or c0 >= c1:
+            continue
+        rr, cc = np.mgrid[r0:r1, c0:c1]
+        disc = (rr - r) ** 2 + (cc - c) ** 2 <= max(rad_px, 0.5) ** 2
+        if not disc.any():
+            continue
+        window = np.asarray(data[:, r0:r1, c0:c1], dtype=np.float64)[:, disc]
+        good = np.all(np.isfinite(window), axis=0)
+        if good.any():
+            out[i] = window[:, good].mean(axis=1)
+    return out
+
+
+def spectro_point_errors(reflectance_array, xy_mm, measured, *, pitch_mm, radius_mm=0.5) -> SpectroComparison:
+    """Score an estimate at the spectro points: per-point RMSE and CIE DE2000 (D65, 2 degree).
+
+    Parameters
+    ----------
+    reflectance_array : array (61, y, x)
+        The archive's reflectance (numpy, dask or xarray).
+    xy_mm : array_like (n, 2)
+        Point positions (x_mm, y_mm) in the painting frame (scan set ``spectro_points``).
+    measured : array_like (n, 61)
+        Measured reflectances on ``conventions.WAVELENGTHS``.
+    pitch_mm : float
+        Pixel pitch.
+    radius_mm : float
+        Radius of the averaging disc: the spectro-radiometer's spot, no larger than the uniform
+        paint area around the points (the simulator picks points whose disc of
+        ``min(0.6, side / 60)`` mm holds one paint: ~0.17 mm on a 384 px test painting).
+    """
+    from .colour_preview import delta_e2000, rmse
+
+    xy = np.asarray(xy_mm, dtype=np.float64).reshape(-1, 2)
+    measured = np.asarray(measured, dtype=np.float64)
+    if measured.shape != (len(xy), WAVELENGTHS.size):
+        raise PaintscanError(f"measured must be ({len(xy)}, {WAVELENGTHS.size}), got {measured.shape}")
+    est = sample_discs(reflectance_array, xy, pitch_mm=pitch_mm, radius_mm=radius_mm)
+    return SpectroComparison(xy, est, measured, rmse(est, measured), delta_e2000(est, measured))
+
+
+def plot_spectro_points(comparison: SpectroComparison, *, columns=5, title=None):
+    """A grid of small panels, estimate (red) vs measurement (black) per point, like the paper's Fig. 8.
+
+    Returns a ``matplotlib.figure.Figure`` (not shown; save it with ``fig.savefig``).
+    """
+    from matplotlib.figure import Figure
+
+    n = len(comparison.xy_mm)
+    columns = max(1, min(columns, n))
+    rows = max(1, -(-n // columns))
+    fig = Figure(figsize=(2.2 * columns, 1.8 * rows + 0.6), layout="constrained")
+    axes = fig.subplots(rows, columns, sharex=True, sharey=True, squeeze=False)
+    for i, ax in enumerate(axes.ravel()):
+        if i >= n:
+            ax.set_axis_off()
+            continue
+        ax.plot(WAVELENGTHS, comparison.measured[i], color="black", lw=1.2, label="measured")
+        ax.plot(WAVELENGTHS, comparison.estimate[i], color="red", lw=1.2, label="estimated")
+        ax.set_title(f"{i + 1}: RMSE {comparison.rmse[i]:.4f}, "
+                     f"$\\Delta E_{{00}}$ {comparison.de2000[i]:.2f}", fontsize=7)
+        ax.set_ylim(0, 1)
+        ax.tick_params(labelsize=6)
+    axes[0, 0].legend(fontsize=6, loc="upper left")
+    fig.supxlabel("wavelength (nm)", fontsize=8)
+    fig.supylabel("reflectance factor", fontsize=8)
+    fig.suptitle(title or f"{n} spectro points: mean RMSE {comparison.mean_rmse:.4f}, "
+                          f"mean $\\Delta E_{{00}}$ {comparison.mean_de2000:.2f}", fontsize=9)
+    return fig
