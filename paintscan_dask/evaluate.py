@@ -114,3 +114,42 @@ def table1(archive: xr.Dataset, truth: xr.Dataset | None = None) -> dict:
         rows.update({f"height_{k}_um": v for k, v in height_errors(archive.height.data, truth.height.data,
                                                                     mask).items()})
     return rows
+
+
+# ---- per-tile summaries (NumPy, for tests and small tiles) ---------------------------------
+
+def _finite_within(values, mask):
+    """The finite entries of ``values`` inside ``mask`` (everywhere if None), as a flat array."""
+    values = np.asarray(values, dtype=np.float64)
+    keep = np.isfinite(values)
+    if mask is not None:
+        keep &= np.asarray(mask, dtype=bool)
+    return values[keep]
+
+
+def angular_error_deg(normal, truth, mask=None) -> dict:
+    """Angle (degrees) between estimated and true unit normals (3, ...): mean, max, min over a mask.
+
+    Pixels where either is NaN are left out; ``mask`` (bool, ...) restricts
+    further. Returns ``{"mean", "max", "min", "count"}`` (Table 1's normal rows).
+    """
+    a = _finite_within(angle_between_deg(normal, truth), mask)
+    if not a.size:
+        return {"mean": np.nan, "max": np.nan, "min": np.nan, "count": 0}
+    return {"mean": float(a.mean()), "max": float(a.max()), "min": float(a.min()), "count": int(a.size)}
+
+
+def height_error_um(height, truth, mask=None, *, remove_mean: bool = False) -> dict:
+    """|dz| (um) between estimated and true heights: ``{"mean", "max", "rms", "count"}`` over a mask.
+
+    ``remove_mean`` first removes the mean difference (for heights known only
+    up to a constant, i.e. without laser points).
+    """
+    d = _finite_within(np.asarray(height, dtype=np.float64) - np.asarray(truth, dtype=np.float64), mask)
+    if not d.size:
+        return {"mean": np.nan, "max": np.nan, "rms": np.nan, "count": 0}
+    if remove_mean:
+        d = d - d.mean()
+    a = np.abs(d)
+    return {"mean": float(a.mean()), "max": float(a.max()), "rms": float(np.sqrt((d * d).mean())),
+            "count": int(a.size)}

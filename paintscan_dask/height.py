@@ -572,27 +572,7 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
     return height
 
 
-# ---- metrics and figures (Table 1 rows, Fig. 10) -------------------------------------------
-
-def height_error_um(height, truth, mask=None, *, remove_mean: bool = False) -> dict:
-    """|dz| (um) between estimated and true heights: ``{"mean", "max", "rms", "count"}`` over a mask.
-
-    ``remove_mean`` first removes the mean difference (for heights known only
-    up to a constant, i.e. without laser points).
-    """
-    d = np.asarray(height, dtype=np.float64) - np.asarray(truth, dtype=np.float64)
-    keep = np.isfinite(d)
-    if mask is not None:
-        keep &= np.asarray(mask, dtype=bool)
-    d = d[keep]
-    if not d.size:
-        return {"mean": np.nan, "max": np.nan, "rms": np.nan, "count": 0}
-    if remove_mean:
-        d = d - d.mean()
-    a = np.abs(d)
-    return {"mean": float(a.mean()), "max": float(a.max()), "rms": float(np.sqrt((d * d).mean())),
-            "count": int(a.size)}
-
+# ---- figures (Fig. 10) ----------------------------------------------------------------------
 
 def plot_height(height, *, pitch_mm: float, truth=None, laser=None, stride: int | None = None, path=None):
     """A figure like the paper's Fig. 10: the height as a 3-D mesh (red), truth (black) if given.

@@ -321,7 +321,7 @@ def normals_dask(aligned, valid, light, *, weights, albedo_lamp=0, albedo_model:
     return stacked[:3], stacked[3]
 
 
-# ---- metrics and figures (Table 1 rows, Fig. 9) --------------------------------------------
+# ---- the angle kernel and figures (Fig. 9) ---------------------------------------------------
 
 def angle_between_deg(n, t) -> np.ndarray:
     """Angle (degrees) between vectors along axis 0 of ``n`` and ``t``; NaN where either is NaN.
@@ -332,22 +332,6 @@ def angle_between_deg(n, t) -> np.ndarray:
     t = np.asarray(t, dtype=np.float64)
     cross = np.linalg.norm(np.cross(n, t, axis=0), axis=0)
     return np.degrees(np.arctan2(cross, np.sum(n * t, axis=0)))
-
-
-def angular_error_deg(normal, truth, mask=None) -> dict:
-    """Angle (degrees) between estimated and true unit normals (3, ...): mean, max, min over a mask.
-
-    Pixels where either is NaN are left out; ``mask`` (bool, ...) restricts
-    further. Returns ``{"mean", "max", "min", "count"}`` (Table 1's normal rows).
-    """
-    angle = angle_between_deg(normal, truth)
-    keep = np.isfinite(angle)
-    if mask is not None:
-        keep &= np.asarray(mask, dtype=bool)
-    a = angle[keep]
-    if not a.size:
-        return {"mean": np.nan, "max": np.nan, "min": np.nan, "count": 0}
-    return {"mean": float(a.mean()), "max": float(a.max()), "min": float(a.min()), "count": int(a.size)}
 
 
 def normal_map_rgb(normal, *, method: str = "hsv", max_slant_deg: float = 45.0) -> np.ndarray:

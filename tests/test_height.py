@@ -9,7 +9,8 @@ import pytest
 from scipy import ndimage
 
 from paintscan_dask.conventions import UM_PER_MM, normals_from_gradients, normals_from_height
-from paintscan_dask.height import (block_mean, dct_poisson, gradients_from_normals, height_dask, height_error_um,
+from paintscan_dask.evaluate import height_error_um
+from paintscan_dask.height import (block_mean, dct_poisson, gradients_from_normals, height_dask,
                                    height_global, laser_cutoff_mm, plot_height, synthetic_relief)
 
 PITCH = 0.05  # mm

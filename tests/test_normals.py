@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from paintscan_dask.conventions import light_vector, normals_from_height
+from paintscan_dask.evaluate import angular_error_deg
 from paintscan_dask.instrument import response_matrix
-from paintscan_dask.normals import (angular_error_deg, luminance, luminance_weights, normal_map_legend,
-                                    normal_map_rgb, normals_dask, photometric_stereo)
+from paintscan_dask.normals import (luminance, luminance_weights, normal_map_legend, normal_map_rgb, normals_dask,
+                                    photometric_stereo)
 
 AZIMUTHS = [0, 90, 180, 270, 45, 135, 315, 225]  # the columns of Eq. 10
 
