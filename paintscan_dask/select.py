@@ -20,8 +20,8 @@ highlights by one of the tests of ``METHODS``:
     The scatter is local because the model error is: on smooth paint the residuals are the
     sensor noise (~0.7 %), but where the relief changes within a pixel each direction, rotated
     on the bed, resamples it differently and clean residuals reach 5 % and more. One global
-    sigma dropped 25-32 % of the clean observations of simulated paintings; the local scatter,
-    at the same highlight and shadow recall, 21-25 % (``docs/method.md``).
+    sigma dropped 25-32 % of the clean observations of simulated 1024 px paintings; the local
+    scatter, at highlight and shadow recall >= 0.9, 21-23 % (``docs/method.md``).
 
 References
 ----------
@@ -106,8 +106,8 @@ def lambertian_residuals(intensity, light, valid):
     """Weighted least-squares ``m`` of ``I_j = m . l_j`` per pixel and the predictions.
 
     ``intensity``, ``valid`` (D, P); ``light`` (D, 3). Returns ``m`` (P, 3), ``pred`` (D, P).
-    The symmetric 3 x 3 normal equations are solved by Cramer's rule on (P,) rows: 20x
-    faster than a batched ``linalg.solve`` of (P, 3, 3) arrays.
+    The symmetric 3 x 3 normal equations are solved by Cramer's rule on (P,) rows: about 6x
+    faster on a 512 x 512 px block than a batched ``linalg.solve`` of (P, 3, 3) arrays.
     """
     w = valid.astype(np.float64)
     pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
@@ -430,8 +430,10 @@ def select(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, thr
                                 light, depth, method=method, **params)
     else:
         valid = valid_cube(aligned, light, saturated, method=method, **params)
+    effective = {name: p.default for name, p in inspect.signature(METHODS[method]).parameters.items()
+                 if p.kind is p.KEYWORD_ONLY} | params
     attrs = {"units": "1", "long_name": "observation kept by data selection", "method": method,
-             **{k: float(v) for k, v in params.items() if v is not None}}
+             **{k: float(v) for k, v in effective.items() if v is not None}}
     template = xr.Dataset({"valid": (("direction", "lamp", "y", "x"), valid, attrs)})
     archive_io.declare(archive, template, {"valid": valid.chunksize})
     store_blocks(valid, archive, "valid", progress=progress)
