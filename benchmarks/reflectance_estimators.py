@@ -232,7 +232,7 @@ def evaluate_painting(size, seed, geometry, methods, radius_mm, workdir=None, ti
     azimuths = np.array([lamp.azimuth_deg for lamp in ss.lamps])[None]
     light = painting_light_vector(azimuths, 45.0, truth.rotation_deg.values[:, None])
     cube = da.from_array(aligned, chunks=(n_dir, n_lamp, 3, 128, 128))
-    sigma2 = rf.noise_variance_dask(cube, valid, truth.normal.values, light)
+    sigma2 = rf.noise_model_dask(cube, valid, truth.normal.values, light).variance
     if timing:
         t = min(timing, n)
         rho, count = rf.combine_observations(aligned[..., :t, :t], valid[..., :t, :t], truth.normal.values[:, :t, :t],

@@ -21,7 +21,7 @@ scanner" (the seed paper), Eq. 2-6.
 
 from __future__ import annotations
 
-import warnings
+from typing import NamedTuple
 
 import numpy as np
 
@@ -142,34 +142,83 @@ def combine_observations(aligned, valid, normal=None, light=None, incidence_deg=
     return rho.reshape(-1, *rho.shape[2:]).astype(dtype), den.astype(np.float32)
 
 
-def noise_variance_parts(aligned, valid, normal=None, light=None, incidence_deg=DEFAULT_INCIDENCE_DEG, *,
-                         min_shading=MIN_SHADING):
-    """Per-pixel residual variances of the shading fit, the sums ``noise_variance`` reduces.
+def _residual_sums(obs, a, use, rho):
+    """Per pixel: sum of squared residuals of the shading fit (L, 3, y, x) and their degrees of freedom
+    (L, y, x), the number of usable observations minus one (0 or less: no spread to measure)."""
+    resid = np.where(use[:, :, None], obs - a[:, :, None] * np.nan_to_num(rho)[None], 0.0)
+    return np.einsum("dlcyx,dlcyx->lcyx", resid, resid), use.sum(axis=0) - 1
+
+
+def residual_variances(aligned, valid, normal=None, light=None, incidence_deg=DEFAULT_INCIDENCE_DEG, *,
+                       min_shading=MIN_SHADING):
+    """Per-pixel residual variances of the shading fit and their degrees of freedom (kernel).
 
     Returns
     -------
     s2 : ndarray (L*3, n)
-        Unbiased residual variance ``sum_j (o_j - a_j rho)^2 / (k - 1)`` of each pixel with
-        k >= 2 usable observations, divided by the median of chi^2_{k-1} / (k - 1), so that the
-        median over pixels estimates sigma^2 whatever mix of k the tile has; NaN-padded where
-        the lamps have different numbers of such pixels (reduce with ``np.nanmedian``).
+        Unbiased residual variance ``sum_j (o_j - a_j rho)^2 / (k - 1)`` of each pixel with k >= 2
+        usable observations; NaN-padded where the lamps have different numbers of such pixels.
+    dof : ndarray (L*3, n)
+        ``k - 1`` of each entry (NaN in the padding).
     """
+    obs, a, use, rho, _ = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
+    ss, dof = _residual_sums(obs, a, use, rho)
+    s2, dofs = [], []
+    for lamp in range(dof.shape[0]):
+        d = dof[lamp].ravel()
+        keep = d >= 1
+        for c in range(ss.shape[1]):
+            s2.append(ss[lamp, c].ravel()[keep] / d[keep])
+            dofs.append(d[keep].astype(np.float64))
+    n = max(len(v) for v in s2)
+    return tuple(np.stack([np.pad(v, (0, n - len(v)), constant_values=np.nan) for v in values])
+                 for values in (s2, dofs))
+
+
+def noise_variance_of(s2, dof) -> np.ndarray:
+    """sigma^2 per band from ``residual_variances``: the median over pixels of each s^2 divided by
+    the median of chi^2_dof / dof (so that the median estimates sigma^2 whatever mix of k the
+    pixels have), robust against the few pixels with a highlight or a misregistered edge left."""
     from scipy.stats import chi2
 
-    obs, a, use, rho, _ = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
-    resid = np.where(use[:, :, None], obs - a[:, :, None] * np.nan_to_num(rho)[None], 0.0)
-    k = use.sum(axis=0)  # (L, y, x)
-    ss = np.einsum("dlcyx,dlcyx->lcyx", resid, resid)
-    out = []
-    for lamp in range(k.shape[0]):
-        kk = k[lamp].ravel()
-        keep = kk >= 2
-        dof = kk[keep] - 1
-        scale = chi2.median(dof) / dof  # median of chi^2_dof / dof
-        for c in range(ss.shape[1]):
-            out.append(ss[lamp, c].ravel()[keep] / dof / scale)
-    n = max(len(o) for o in out)
-    return np.stack([np.pad(o, (0, n - len(o)), constant_values=np.nan) for o in out])
+    out = np.full(len(s2), np.nan)
+    for b, (v, d) in enumerate(zip(s2, dof)):
+        keep = np.isfinite(v) & np.isfinite(d)
+        if keep.any():
+            out[b] = np.median(v[keep] / (chi2.median(d[keep]) / d[keep]))
+    return out
+
+
+def prior_dof_of(s2, dof) -> np.ndarray:
+    """d0 per band: how many observations' worth the painting's sigma^2 counts against a pixel's own spread.
+
+    The per-pixel variances of a painting spread more than noise alone would make them: where
+    the Lambertian model fails (a relief that changes within a pixel, a soft shadow edge) the
+    observations disagree. Model each pixel's variance as drawn from a scaled inverse
+    chi^2 with d0 degrees of freedom and fit d0 by moments on ``log s^2`` (Smyth 2004, section 6.2):
+    with ``e = log s^2 - digamma(dof / 2) + log(dof / 2)``,
+    ``var(e) - mean(trigamma(dof / 2)) = trigamma(d0 / 2)``. Large d0: the pixels are
+    alike and sigma^2 fits all of them; small d0: they differ and each pixel's own spread
+    should count (``moderated_count``). ``inf`` where the spread is no more than noise's.
+
+    References
+    ----------
+    Smyth, G. K. (2004), "Linear models and empirical Bayes methods for assessing differential
+    expression in microarray experiments", Stat. Appl. Genet. Mol. Biol. 3(1), doi:10.2202/1544-6115.1027.
+    """
+    from scipy.optimize import brentq
+    from scipy.special import digamma, polygamma
+
+    out = np.full(len(s2), np.nan)
+    for b, (v, d) in enumerate(zip(s2, dof)):
+        keep = np.isfinite(v) & np.isfinite(d) & (v > 0)
+        if keep.sum() < 2:
+            continue
+        half = d[keep] / 2.0
+        e = np.log(v[keep]) - digamma(half) + np.log(half)  # log s^2 with its chi^2 bias taken out
+        excess = e.var() - polygamma(1, half).mean()
+        out[b] = np.inf if excess <= 0 else brentq(lambda x: polygamma(1, x / 2) - excess, 1e-6, 1e8)
+    return out
 
 
 def noise_variance(aligned, valid, normal=None, light=None, incidence_deg=DEFAULT_INCIDENCE_DEG, *,
@@ -194,21 +243,52 @@ def noise_variance(aligned, valid, normal=None, light=None, incidence_deg=DEFAUL
         Variance of one observation, in the units of H s squared; NaN for a band with no pixel
         of two or more usable observations. The noise of the combined rho is this / count.
     """
-    s2 = noise_variance_parts(aligned, valid, normal, light, incidence_deg, min_shading=min_shading)
-    if s2.shape[1] == 0:
-        return np.full(s2.shape[0], np.nan)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # a lamp without repeats: NaN, as documented
-        return np.nanmedian(s2, axis=1)
+    return noise_variance_of(*residual_variances(aligned, valid, normal, light, incidence_deg,
+                                                 min_shading=min_shading))
+
+
+def moderated_count(count, ss, dof, noise, noise_dof) -> np.ndarray:
+    """Effective count (L, ...) per lamp that gives each pixel the noise of its own observations.
+
+    A pixel's variance in band c is moderated between the painting's sigma_c^2 and its own
+    residuals, ``v_c = (d0 sigma_c^2 + ss_c) / (d0 + dof)``: the posterior mean of Smyth (2004),
+    with ``d0`` from ``prior_dof_of``. The shading factor that a wrong normal or a soft shadow
+    gets wrong multiplies all three bands of a lamp alike, so the lamp's count is scaled by one
+    factor, the mean of ``sigma_c^2 / v_c`` over its bands. Pixels whose observations
+    disagree then lean on the prior rather than pass their error on to the spectrum's ends,
+    where six bands see little; pixels with one observation keep their count.
+
+    Parameters
+    ----------
+    count : (L, ...) ``sum_j a_j^2`` per lamp (``combine_observations``).
+    ss : (L, 3, ...) squared residuals of the shading fit; dof : (L, ...) their degrees of freedom.
+    noise : (L*3,) sigma^2; noise_dof : (L*3,) d0 (``inf``: the count unchanged).
+    """
+    lamps = count.shape[0]
+    sigma2 = np.asarray(noise, dtype=np.float64).reshape(lamps, 3, *([1] * (count.ndim - 1)))
+    d0 = np.asarray(noise_dof, dtype=np.float64).reshape(sigma2.shape)
+    dof = np.maximum(dof, 0)[:, None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        variance = np.where(np.isinf(d0) | (dof == 0), sigma2, (d0 * sigma2 + ss) / (d0 + dof))
+        ratio = np.where(variance > 0, sigma2 / variance, 1.0)
+    return count * ratio.mean(axis=1)
 
 
 # ----------------------------------------------------------------------------- tile kernel
 
 def reflectance_kernel(aligned, valid, normal, light, H, *, incidence_deg=DEFAULT_INCIDENCE_DEG,
-                       method=DEFAULT_METHOD, prior=None, noise, min_shading=MIN_SHADING, metric_noise=None):
-    """Kernel: observation stack tile -> reflectance tile (61, y, x) float32 (``metric_noise``: see
-    ``wiener.estimate_reflectance``)."""
-    rho, count = combine_observations(aligned, valid, normal, light, incidence_deg, min_shading=min_shading)
+                       method=DEFAULT_METHOD, prior=None, noise, noise_dof=None, min_shading=MIN_SHADING,
+                       metric_noise=None):
+    """Kernel: observation stack tile -> reflectance tile (61, y, x) float32.
+
+    ``noise`` is sigma^2 per band; with ``noise_dof`` (d0 per band, ``prior_dof_of``) each pixel's
+    noise is moderated by its own residuals (``moderated_count``), without it every pixel has
+    sigma^2. ``metric_noise``: see ``wiener.estimate_reflectance``.
+    """
+    obs, a, use, rho, count = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
+    if noise_dof is not None:
+        count = moderated_count(count, *_residual_sums(obs, a, use, rho), noise, noise_dof)
+    rho = rho.reshape(-1, *rho.shape[2:]).astype(_float_dtype(aligned))
     # rho keeps its dtype (float32 from a float32 cube): the estimators compute in float64 (local-wiener
     # partly in float32) either way, and a float32 rho gets its float32 result without a float64 copy
     s = estimate_reflectance(rho, H, method=method, prior=prior, noise=noise, count=count, metric_noise=metric_noise)
@@ -217,7 +297,7 @@ def reflectance_kernel(aligned, valid, normal, light, H, *, incidence_deg=DEFAUL
 
 # ----------------------------------------------------------------------------- dask layer
 
-def reflectance_attrs(method: str, prior: Prior, noise) -> dict:
+def reflectance_attrs(method: str, prior: Prior, noise, noise_dof) -> dict:
     """``units``, ``long_name`` and provenance attrs of the archive's ``reflectance`` variable."""
     return {
         "units": "1",
@@ -226,6 +306,9 @@ def reflectance_attrs(method: str, prior: Prior, noise) -> dict:
         "prior": prior.name,
         "prior_samples": int(len(prior)),
         "noise_variance": [float(v) for v in np.atleast_1d(noise)],
+        # d0 = inf (no moderation) as a string: JSON has no infinity
+        "noise_dof": [float(v) if np.isfinite(v) else "inf"
+                      for v in np.broadcast_to(np.asarray(noise_dof, dtype=np.float64), np.shape(np.atleast_1d(noise)))],
     }
 
 
@@ -277,12 +360,21 @@ def _stack_inputs(aligned, valid, normal):
     return aligned, valid, normal, ych, xch
 
 
-def noise_variance_dask(aligned, valid, normal=None, light=None, incidence_deg=DEFAULT_INCIDENCE_DEG, *,
-                        min_shading=MIN_SHADING, max_blocks=16) -> np.ndarray:
-    """``noise_variance`` of a dask cube from up to ``max_blocks`` evenly spread spatial chunks (computes).
+class NoiseModel(NamedTuple):
+    """The noise of one observation, measured on a painting (``noise_model_dask``)."""
 
-    The median over all pixels of the chosen chunks; a painting's noise statistics do not need
-    every pixel, and this keeps the pass to a few chunks.
+    variance: np.ndarray
+    """sigma^2 per band (``noise_variance_of``)."""
+    dof: np.ndarray
+    """d0 per band (``prior_dof_of``): the weight of sigma^2 against a pixel's own spread."""
+
+
+def noise_model_dask(aligned, valid, normal=None, light=None, incidence_deg=DEFAULT_INCIDENCE_DEG, *,
+                     min_shading=MIN_SHADING, max_blocks=16) -> NoiseModel:
+    """sigma^2 and d0 of a dask cube from up to ``max_blocks`` evenly spread spatial chunks (computes).
+
+    Both from the residual variances of all pixels of the chosen chunks; a painting's noise
+    statistics do not need every pixel, and this keeps the pass to a few chunks.
     """
     import dask
 
@@ -292,7 +384,7 @@ def noise_variance_dask(aligned, valid, normal=None, light=None, incidence_deg=D
     pick = np.unique(np.linspace(0, len(blocks) - 1, min(max_blocks, len(blocks))).round().astype(int))
 
     def part(a, v, n):
-        return noise_variance_parts(a, v[:, :, 0], n[0, 0], light, incidence_deg, min_shading=min_shading)
+        return residual_variances(a, v[:, :, 0], n[0, 0], light, incidence_deg, min_shading=min_shading)
 
     tasks = []
     for b in pick:
@@ -300,18 +392,16 @@ def noise_variance_dask(aligned, valid, normal=None, light=None, incidence_deg=D
         tasks.append(dask.delayed(part)(aligned.blocks[:, :, :, i, j], valid.blocks[:, :, :, i, j],
                                         normal.blocks[:, :, :, i, j]))
     parts = dask.compute(*tasks)
-    s2 = np.concatenate(parts, axis=1)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        var = np.nanmedian(s2, axis=1) if s2.shape[1] else np.full(s2.shape[0], np.nan)
-    if not np.all(np.isfinite(var)):
+    s2, dof = (np.concatenate([p[k] for p in parts], axis=1) for k in range(2))
+    model = NoiseModel(noise_variance_of(s2, dof), prior_dof_of(s2, dof))
+    if not np.all(np.isfinite(model.variance)):
         raise PaintscanError("noise: some band has no pixel with two usable observations in the sampled "
                              "chunks; pass noise= (sigma^2 per band) explicitly")
-    return var
+    return model
 
 
 def reflectance(aligned, valid, normal, light, H, *, incidence_deg=DEFAULT_INCIDENCE_DEG,
-                method=DEFAULT_METHOD, prior=None, noise=None, min_shading=MIN_SHADING):
+                method=DEFAULT_METHOD, prior=None, noise=None, noise_dof=None, min_shading=MIN_SHADING):
     """Spectral reflectance (wavelength, y, x) float32 as a lazy dask array (the archive product).
 
     Parameters
@@ -333,8 +423,11 @@ def reflectance(aligned, valid, normal, light, H, *, incidence_deg=DEFAULT_INCID
     prior : Prior or array or None
         Prior reflectances; None: ``priors.default_prior()``.
     noise : float or array_like (L*3,) or None
-        sigma^2 per band of one observation; None: measured now with ``noise_variance_dask``
+        sigma^2 per band of one observation; None: measured now with ``noise_model_dask``
         (this computes a few chunks while the graph is built).
+    noise_dof : float or array_like (L*3,) or None
+        d0 of ``moderated_count`` (each pixel's noise moderated by its own residuals); None:
+        measured with ``noise_model_dask``; ``inf``: every pixel gets sigma^2.
 
     Returns
     -------
@@ -347,24 +440,29 @@ def reflectance(aligned, valid, normal, light, H, *, incidence_deg=DEFAULT_INCID
     if light.shape != (d, l, 3):
         raise PaintscanError(f"light must be {(d, l, 3)}, got {light.shape}")
     H = check_response_matrix(H, l * c)
-    if noise is None:
-        noise = noise_variance_dask(aligned[:, :, :], valid[:, :, 0], normal[0, 0], light, incidence_deg,
+    if noise is None or noise_dof is None:
+        measured = noise_model_dask(aligned, valid[:, :, 0], normal[0, 0], light, incidence_deg,
                                     min_shading=min_shading)
+        noise = measured.variance if noise is None else noise
+        noise_dof = measured.dof if noise_dof is None else noise_dof
     noise = check_noise(noise, l * c)
+    noise_dof = np.broadcast_to(np.asarray(noise_dof, dtype=np.float64), (l * c,))
+    if np.any(np.isnan(noise_dof) | (noise_dof <= 0)):
+        raise PaintscanError(f"noise_dof must be > 0 (inf: no moderation), got {noise_dof.tolist()}")
     prior = as_prior(prior)
 
     metric_noise = noise / d  # a pixel seen in every direction: one set of local-wiener cells for all tiles
 
     def kernel(a, v, n):
         return reflectance_kernel(a, v[:, :, 0], n[0, 0], light, H, incidence_deg=incidence_deg,
-                                  method=method, prior=prior, noise=noise, min_shading=min_shading,
-                                  metric_noise=metric_noise)
+                                  method=method, prior=prior, noise=noise, noise_dof=noise_dof,
+                                  min_shading=min_shading, metric_noise=metric_noise)
 
     da = _dask()
     from dask.base import tokenize
 
     name = "reflectance-" + tokenize(aligned, valid, normal, light, H, incidence_deg, method,
-                                     prior.samples, noise, min_shading)
+                                     prior.samples, noise, noise_dof, min_shading)
     return da.map_blocks(kernel, aligned, valid, normal, drop_axis=[0, 1], chunks=((WAVELENGTHS.size,), ych, xch),
                          dtype=REFLECTANCE_DTYPE, name=name, meta=np.empty((0, 0, 0), REFLECTANCE_DTYPE))
 
@@ -391,10 +489,12 @@ def rgb_preview(reflectance_array):
 # ----------------------------------------------------------------------------- stage
 
 def reflectance_stage(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, noise=None,
-                      min_shading: float = MIN_SHADING) -> None:
+                      noise_dof=None, min_shading: float = MIN_SHADING) -> None:
     """Stage ``reflectance``: ``reflectance`` (wavelength, y, x) and its sRGB preview ``rgb`` (y, x, rgb).
 
     The prior is the scan set's ``reflectance_prior`` when it has one, else ``priors.default_prior()``.
+    ``noise`` (sigma^2 per band) and ``noise_dof`` (d0; ``inf``: no per-pixel moderation) are
+    measured on the painting unless given (``noise_model_dask``).
     """
     import xarray as xr
     import zarr
@@ -411,13 +511,15 @@ def reflectance_stage(scanset, archive, *, progress=None, method: str = DEFAULT_
     prior = (Prior(np.asarray(group["prior_reflectance"][...]), name="scan set reflectance_prior")
              if "prior_reflectance" in group else None)
     prior = as_prior(prior)
-    if noise is None:
-        noise = noise_variance_dask(obs.aligned, obs.valid, normal, obs.light, obs.incidence_deg,
+    if noise is None or noise_dof is None:
+        measured = noise_model_dask(obs.aligned, obs.valid, normal, obs.light, obs.incidence_deg,
                                     min_shading=min_shading)
+        noise = measured.variance if noise is None else noise
+        noise_dof = measured.dof if noise_dof is None else noise_dof
     estimate = reflectance(obs.aligned, obs.valid, normal, obs.light, obs.H, incidence_deg=obs.incidence_deg,
-                           method=method, prior=prior, noise=noise, min_shading=min_shading)
+                           method=method, prior=prior, noise=noise, noise_dof=noise_dof, min_shading=min_shading)
     template = xr.Dataset({"reflectance": (("wavelength", "y", "x"), estimate,
-                                           reflectance_attrs(method, prior, noise))})
+                                           reflectance_attrs(method, prior, noise, noise_dof))})
     archive_io.declare(archive, template, {"reflectance": estimate.chunksize})
     store_blocks(estimate, archive, "reflectance", progress=progress)
 

@@ -178,14 +178,16 @@ def _adaptive_index(prior: Prior, H, observed, noise_level):
     return entry
 
 
-def adaptive_wiener(rho, H, prior: Prior, noise, *, neighbours=ADAPTIVE_NEIGHBOURS, blend=ADAPTIVE_BLEND):
+def adaptive_wiener(rho, H, prior: Prior, noise, *, neighbours=ADAPTIVE_NEIGHBOURS, blend=ADAPTIVE_BLEND,
+                    level=None):
     """Wiener estimate with a per-pixel local prior (kernel on (P, B) rows).
 
     The first estimate is the plain Wiener one; the ``neighbours`` prior samples nearest to it
     (distance between the Wiener estimates of rho and of each sample's H s) get Gaussian weights
     of width their median distance, and the pixel's prior second moment is
     ``blend * sum_i w_i s_i s_i^T + (1 - blend) * C``. Bands missing in a pixel drop out of both
-    the distance and the estimate.
+    the distance and the estimate. ``level`` (B,): the noise the metric is built for (as in
+    ``local_wiener``); None: the median over the rows of each band pattern.
     """
     n_out = H.shape[1]
     out = np.full((len(rho), n_out), np.nan)
@@ -198,7 +200,7 @@ def adaptive_wiener(rho, H, prior: Prior, noise, *, neighbours=ADAPTIVE_NEIGHBOU
         if not observed.any():
             continue
         rows = np.flatnonzero(inverse == p)
-        L, tree, hs = _adaptive_index(prior, H, observed, np.median(noise[rows], axis=0))
+        L, tree, hs = _adaptive_index(prior, H, observed, np.median(noise[rows], axis=0) if level is None else level)
         for start in range(0, len(rows), _BLOCK):
             sel = rows[start:start + _BLOCK]
             out[sel] = _adaptive_block(rho[sel], noise[sel], observed, L, tree, hs, prior.samples,
@@ -589,7 +591,7 @@ def estimate_reflectance(rho, H, *, method=DEFAULT_METHOD, prior=None, noise, co
         Effective number of observations averaged in rho per lamp (``reflectance.combine_observations``);
         the noise covariance of a pixel is ``diag(sigma^2 / count)``.
     metric_noise : float or array_like (B,) or None
-        ``local-wiener`` only: the noise variance of rho that its metric of first estimates (and
+        ``local-wiener`` and ``adaptive-wiener`` only: the noise variance of rho that its metric of first estimates (and
         so its cached cells) is built for. None: the median over the pixels of this call, so
         that tiles with other counts may get other cells; the dask layer passes one value for a
         whole painting (sigma^2 over the number of directions), so that every tile shares them.
@@ -629,8 +631,8 @@ def estimate_reflectance(rho, H, *, method=DEFAULT_METHOD, prior=None, noise, co
         with np.errstate(divide="ignore"):
             noise_p = np.where(per_band > 0, var / per_band, np.inf)
         flat = np.where(per_band > 0, flat, np.nan)
-    if metric_noise is not None and entry.kernel is local_wiener:
-        s = local_wiener(flat, H, prior, noise_p, level=check_noise(metric_noise, bands))
+    if metric_noise is not None and entry.kernel in (local_wiener, adaptive_wiener):
+        s = entry.kernel(flat, H, prior, noise_p, level=check_noise(metric_noise, bands))
     else:
         s = entry.kernel(flat, H, prior, noise_p)
     if entry.bounded:

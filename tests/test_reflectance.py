@@ -123,6 +123,35 @@ def test_noise_variance_without_repeats_is_nan():
     assert np.all(np.isnan(rf.noise_variance(aligned, valid, None, lights())))
 
 
+def test_prior_dof_recovers_the_spread_of_pixel_variances():
+    """Pixel variances drawn from a scaled inverse chi^2 with d0 = 4, each seen through chi^2 with
+    its own dof: the moment estimator finds d0; pixels that all share one variance give inf."""
+    rng = np.random.default_rng(5)
+    dof = rng.integers(1, 16, (2, 40000)).astype(float)
+    true_var = 0.01 * 4.0 / rng.chisquare(4.0, dof.shape)
+    s2 = true_var * rng.chisquare(dof) / dof
+    np.testing.assert_allclose(rf.prior_dof_of(s2, dof), 4.0, rtol=0.15)
+    alike = 0.01 * rng.chisquare(dof) / dof
+    assert np.all(rf.prior_dof_of(alike, dof) > 50)
+
+
+def test_moderated_count_lowers_only_the_pixels_whose_observations_disagree():
+    rng = np.random.default_rng(6)
+    sigma = 0.01
+    rho = np.full((6, 1, 2), 0.5)
+    aligned, valid, light = stack_from_rho(rho)
+    aligned += sigma * rng.standard_normal(aligned.shape)
+    aligned[0, 0, :, 0, 1] *= 1.5  # one observation of lamp 0 off by half, at pixel (0, 1)
+    obs, a, use, fit, count = rf._shading_fit(aligned, valid, None, light, 45.0, rf.MIN_SHADING)
+    ss, dof = rf._residual_sums(obs, a, use, fit)
+    moderated = rf.moderated_count(count, ss, dof, np.full(6, sigma**2), np.full(6, 2.0))
+    assert moderated[0, 0, 1] < 0.05 * count[0, 0, 1]  # the spoiled lamp counts for little there
+    np.testing.assert_allclose(moderated[1], count[1], rtol=0.6)  # lamp 1 and the clean pixel:
+    np.testing.assert_allclose(moderated[0, 0, 0], count[0, 0, 0], rtol=0.6)  # noise-sized spread
+    unchanged = rf.moderated_count(count, ss, dof, np.full(6, sigma**2), np.full(6, np.inf))
+    np.testing.assert_array_equal(unchanged, count)
+
+
 # ------------------------------------------------------------------ estimators
 
 def test_wiener_without_noise_reproduces_rho_exactly(H, small_prior):
@@ -274,12 +303,14 @@ def scene(H, rows=13, cols=11, seed=3):
 def test_chunked_equals_unchunked_and_dims(H, small_prior, method):
     truth, aligned, valid, normal, light = scene(H)
     noise = rf.noise_variance(aligned, valid, normal, light, 45.0)
+    dof = rf.prior_dof_of(*rf.residual_variances(aligned, valid, normal, light, 45.0))
     # the dask layer builds local-wiener's metric for a pixel seen in all 8 directions, whatever the tile
     whole = rf.reflectance_kernel(aligned, valid, normal, light, H, method=method, prior=small_prior, noise=noise,
-                                  metric_noise=noise / 8)
+                                  noise_dof=dof, metric_noise=noise / 8)
     cube = da.from_array(aligned, chunks=(8, 2, 3, (5, 8), (4, 4, 3)))
     valid_lazy = da.from_array(valid, chunks=(8, 2, 7, 6))  # other chunks: rechunked to the cube's
-    lazy = rf.reflectance(cube, valid_lazy, normal, light, H, method=method, prior=small_prior, noise=noise)
+    lazy = rf.reflectance(cube, valid_lazy, normal, light, H, method=method, prior=small_prior, noise=noise,
+                          noise_dof=dof)
     assert lazy.dtype == np.float32 and lazy.shape == (N_WL, 13, 11)
     assert lazy.chunks == ((N_WL,), (5, 8), (4, 4, 3))
     out = lazy.compute(scheduler="threads")
@@ -287,7 +318,8 @@ def test_chunked_equals_unchunked_and_dims(H, small_prior, method):
     assert np.all(np.isnan(out[:, 1, 1])) and np.isfinite(out[:, 0, 0]).all()
     err = np.sqrt(np.mean((out - truth) ** 2, axis=0))
     assert np.nanmean(err) < 0.06
-    again = rf.reflectance(cube, valid_lazy, normal, light, H, method=method, prior=small_prior, noise=noise)
+    again = rf.reflectance(cube, valid_lazy, normal, light, H, method=method, prior=small_prior, noise=noise,
+                           noise_dof=dof)
     assert again.name == lazy.name
 
 
@@ -295,7 +327,7 @@ def test_dask_layer_measures_the_noise_when_not_given(H, small_prior):
     _, aligned, valid, normal, light = scene(H)
     cube = da.from_array(aligned, chunks=(8, 2, 3, 7, 6))
     lazy = rf.reflectance(cube, valid, normal, light, H, method="wiener", prior=small_prior)
-    direct = rf.noise_variance_dask(cube, valid, normal, light, 45.0, max_blocks=100)
+    direct = rf.noise_model_dask(cube, valid, normal, light, 45.0, max_blocks=100).variance
     np.testing.assert_allclose(direct, rf.noise_variance(aligned, valid, normal, light, 45.0), rtol=0.3)
     assert lazy.compute().shape == (N_WL, 13, 11)
 
