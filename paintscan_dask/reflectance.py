@@ -142,11 +142,17 @@ def combine_observations(aligned, valid, normal=None, light=None, incidence_deg=
     return rho.reshape(-1, *rho.shape[2:]).astype(dtype), den.astype(np.float32)
 
 
-def _residual_sums(obs, a, use, rho):
+def _residual_sums(obs, use, rho, den):
     """Per pixel: sum of squared residuals of the shading fit (L, 3, y, x) and their degrees of freedom
-    (L, y, x), the number of usable observations minus one (0 or less: no spread to measure)."""
-    resid = np.where(use[:, :, None], obs - a[:, :, None] * np.nan_to_num(rho)[None], 0.0)
-    return np.einsum("dlcyx,dlcyx->lcyx", resid, resid), use.sum(axis=0) - 1
+    (L, y, x), the number of usable observations minus one (0 or less: no spread to measure).
+
+    ``sum_j (o_j - a_j rho)^2 = sum_j o_j^2 - rho^2 sum_j a_j^2`` at the least-squares rho, so no
+    residual cube is built (``obs`` is zero where not usable).
+    """
+    sumsq = np.einsum("dlcyx,dlcyx->lcyx", obs, obs)
+    with np.errstate(invalid="ignore"):
+        ss = np.where(den[:, None] > 0, np.maximum(sumsq - np.nan_to_num(rho) ** 2 * den[:, None], 0.0), 0.0)
+    return ss, use.sum(axis=0) - 1
 
 
 def residual_variances(aligned, valid, normal=None, light=None, incidence_deg=DEFAULT_INCIDENCE_DEG, *,
@@ -161,8 +167,8 @@ def residual_variances(aligned, valid, normal=None, light=None, incidence_deg=DE
     dof : ndarray (L*3, n)
         ``k - 1`` of each entry (NaN in the padding).
     """
-    obs, a, use, rho, _ = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
-    ss, dof = _residual_sums(obs, a, use, rho)
+    obs, _, use, rho, den = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
+    ss, dof = _residual_sums(obs, use, rho, den)
     s2, dofs = [], []
     for lamp in range(dof.shape[0]):
         d = dof[lamp].ravel()
@@ -285,9 +291,9 @@ def reflectance_kernel(aligned, valid, normal, light, H, *, incidence_deg=DEFAUL
     noise is moderated by its own residuals (``moderated_count``), without it every pixel has
     sigma^2. ``metric_noise``: see ``wiener.estimate_reflectance``.
     """
-    obs, a, use, rho, count = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
+    obs, _, use, rho, count = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
     if noise_dof is not None:
-        count = moderated_count(count, *_residual_sums(obs, a, use, rho), noise, noise_dof)
+        count = moderated_count(count, *_residual_sums(obs, use, rho, count), noise, noise_dof)
     rho = rho.reshape(-1, *rho.shape[2:]).astype(_float_dtype(aligned))
     # rho keeps its dtype (float32 from a float32 cube): the estimators compute in float64 (local-wiener
     # partly in float32) either way, and a float32 rho gets its float32 result without a float64 copy
@@ -446,7 +452,11 @@ def reflectance(aligned, valid, normal, light, H, *, incidence_deg=DEFAULT_INCID
         noise = measured.variance if noise is None else noise
         noise_dof = measured.dof if noise_dof is None else noise_dof
     noise = check_noise(noise, l * c)
-    noise_dof = np.broadcast_to(np.asarray(noise_dof, dtype=np.float64), (l * c,))
+    try:
+        noise_dof = np.broadcast_to(np.asarray(noise_dof, dtype=np.float64), (l * c,))
+    except ValueError:
+        raise PaintscanError(f"noise_dof must be a number or {l * c} numbers (inf: no moderation), "
+                             f"got {noise_dof!r}") from None
     if np.any(np.isnan(noise_dof) | (noise_dof <= 0)):
         raise PaintscanError(f"noise_dof must be > 0 (inf: no moderation), got {noise_dof.tolist()}")
     prior = as_prior(prior)

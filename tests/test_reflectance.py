@@ -135,6 +135,13 @@ def test_prior_dof_recovers_the_spread_of_pixel_variances():
     assert np.all(rf.prior_dof_of(alike, dof) > 50)
 
 
+def test_noise_dof_refuses_what_is_not_a_positive_number(H, small_prior):
+    _, aligned, valid, normal, light = scene(H)
+    for bad in ("many", 0.0, [1.0, 2.0]):
+        with pytest.raises(PaintscanError, match="noise_dof"):
+            rf.reflectance(aligned, valid, normal, light, H, prior=small_prior, noise=1e-4, noise_dof=bad)
+
+
 def test_moderated_count_lowers_only_the_pixels_whose_observations_disagree():
     rng = np.random.default_rng(6)
     sigma = 0.01
@@ -142,8 +149,8 @@ def test_moderated_count_lowers_only_the_pixels_whose_observations_disagree():
     aligned, valid, light = stack_from_rho(rho)
     aligned += sigma * rng.standard_normal(aligned.shape)
     aligned[0, 0, :, 0, 1] *= 1.5  # one observation of lamp 0 off by half, at pixel (0, 1)
-    obs, a, use, fit, count = rf._shading_fit(aligned, valid, None, light, 45.0, rf.MIN_SHADING)
-    ss, dof = rf._residual_sums(obs, a, use, fit)
+    obs, _, use, fit, count = rf._shading_fit(aligned, valid, None, light, 45.0, rf.MIN_SHADING)
+    ss, dof = rf._residual_sums(obs, use, fit, count)
     moderated = rf.moderated_count(count, ss, dof, np.full(6, sigma**2), np.full(6, 2.0))
     assert moderated[0, 0, 1] < 0.05 * count[0, 0, 1]  # the spoiled lamp counts for little there
     np.testing.assert_allclose(moderated[1], count[1], rtol=0.6)  # lamp 1 and the clean pixel:
