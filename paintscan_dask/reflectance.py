@@ -406,6 +406,15 @@ def noise_model_dask(aligned, valid, normal=None, light=None, incidence_deg=DEFA
     return model
 
 
+def noise_or_measured(noise, noise_dof, aligned, valid, normal, light, incidence_deg, *, min_shading=MIN_SHADING):
+    """``noise`` and ``noise_dof`` as given, those that are None measured (``noise_model_dask``)."""
+    if noise is None or noise_dof is None:
+        measured = noise_model_dask(aligned, valid, normal, light, incidence_deg, min_shading=min_shading)
+        noise = measured.variance if noise is None else noise
+        noise_dof = measured.dof if noise_dof is None else noise_dof
+    return noise, noise_dof
+
+
 def reflectance(aligned, valid, normal, light, H, *, incidence_deg=DEFAULT_INCIDENCE_DEG,
                 method=DEFAULT_METHOD, prior=None, noise=None, noise_dof=None, min_shading=MIN_SHADING):
     """Spectral reflectance (wavelength, y, x) float32 as a lazy dask array (the archive product).
@@ -446,11 +455,8 @@ def reflectance(aligned, valid, normal, light, H, *, incidence_deg=DEFAULT_INCID
     if light.shape != (d, l, 3):
         raise PaintscanError(f"light must be {(d, l, 3)}, got {light.shape}")
     H = check_response_matrix(H, l * c)
-    if noise is None or noise_dof is None:
-        measured = noise_model_dask(aligned, valid[:, :, 0], normal[0, 0], light, incidence_deg,
-                                    min_shading=min_shading)
-        noise = measured.variance if noise is None else noise
-        noise_dof = measured.dof if noise_dof is None else noise_dof
+    noise, noise_dof = noise_or_measured(noise, noise_dof, aligned, valid[:, :, 0], normal[0, 0], light,
+                                         incidence_deg, min_shading=min_shading)
     noise = check_noise(noise, l * c)
     try:
         noise_dof = np.broadcast_to(np.asarray(noise_dof, dtype=np.float64), (l * c,))
@@ -521,11 +527,8 @@ def reflectance_stage(scanset, archive, *, progress=None, method: str = DEFAULT_
     prior = (Prior(np.asarray(group["prior_reflectance"][...]), name="scan set reflectance_prior")
              if "prior_reflectance" in group else None)
     prior = as_prior(prior)
-    if noise is None or noise_dof is None:
-        measured = noise_model_dask(obs.aligned, obs.valid, normal, obs.light, obs.incidence_deg,
-                                    min_shading=min_shading)
-        noise = measured.variance if noise is None else noise
-        noise_dof = measured.dof if noise_dof is None else noise_dof
+    noise, noise_dof = noise_or_measured(noise, noise_dof, obs.aligned, obs.valid, normal, obs.light,
+                                         obs.incidence_deg, min_shading=min_shading)
     estimate = reflectance(obs.aligned, obs.valid, normal, obs.light, obs.H, incidence_deg=obs.incidence_deg,
                            method=method, prior=prior, noise=noise, noise_dof=noise_dof, min_shading=min_shading)
     template = xr.Dataset({"reflectance": (("wavelength", "y", "x"), estimate,
