@@ -122,8 +122,8 @@ def combine_observations(aligned, valid, normal=None, light=None, incidence_deg=
     Returns
     -------
     rho : ndarray (L*3, y, x)
-        Band values, lamp-major (white R, G, B, blue R, G, B), dtype of ``aligned`` (float64 for
-        integer input); NaN for a lamp without a usable observation.
+        Band values, lamp-major (white R, G, B, blue R, G, B), dtype of ``aligned`` but at least
+        float32 (float64 for integer input); NaN for a lamp without a usable observation.
     count : ndarray (L, y, x) float32
         Effective number of observations ``sum_j a_j^2`` per lamp (the number of valid
         observations on a flat surface): the noise variance of rho is sigma^2 / count.
@@ -138,7 +138,7 @@ def combine_observations(aligned, valid, normal=None, light=None, incidence_deg=
     ([0.4, 0.4, 0.4], [2.0])
     """
     _, _, _, rho, den = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
-    dtype = _float_dtype(aligned)
+    dtype = np.promote_types(_float_dtype(aligned), np.float32)  # a float16 cube gives float32 bands
     return rho.reshape(-1, *rho.shape[2:]).astype(dtype), den.astype(np.float32)
 
 
@@ -294,7 +294,7 @@ def reflectance_kernel(aligned, valid, normal, light, H, *, incidence_deg=DEFAUL
     obs, _, use, rho, count = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
     if noise_dof is not None:
         count = moderated_count(count, *_residual_sums(obs, use, rho, count), noise, noise_dof)
-    rho = rho.reshape(-1, *rho.shape[2:]).astype(_float_dtype(aligned))
+    rho = rho.reshape(-1, *rho.shape[2:]).astype(np.promote_types(_float_dtype(aligned), np.float32))
     # rho keeps its dtype (float32 from a float32 cube): the estimators compute in float64 (local-wiener
     # partly in float32) either way, and a float32 rho gets its float32 result without a float64 copy
     s = estimate_reflectance(rho, H, method=method, prior=prior, noise=noise, count=count, metric_noise=metric_noise)

@@ -37,6 +37,11 @@ SUPPORT_PX = {"linear": 1, "cubic": 12, "quintic": 16}
 """Margin (px) read around a window: the kernel's reach, or for the splines the decay of
 their prefilter (pole 0.27 for cubic: 0.27^12 < 1e-6), so that chunks agree to float32."""
 DTYPES = ("float32", "float16")
+DEFAULT_DTYPE = "float16"
+"""Dtype of ``aligned``. float16 keeps 11 significant bits (relative rounding <= 2.4e-4, against ~1 % of
+noise in one observation): on a 2048 px painting every Table 1 figure agreed with float32 to the 4th
+digit, ``aligned`` took 222 instead of 511 MB and the run was as fast (docs/performance.md). The stages
+that read it compute in float32 or float64."""
 SATURATED_WEIGHT = 1e-3
 """An output pixel is saturated when saturated scan pixels carry more than this share of its bilinear weight
 (that is: any; a clipped neighbour biases the interpolated value)."""
@@ -198,7 +203,7 @@ def _cube(archive, what, kernel, chunk, dtype):
                          meta=np.empty((0,) * (len(lead) + 2), dtype=out_dtype))
 
 
-def aligned_cube(archive, *, kernel="cubic", chunk=DEFAULT_CHUNK, dtype="float32") -> da.Array:
+def aligned_cube(archive, *, kernel="cubic", chunk=DEFAULT_CHUNK, dtype=DEFAULT_DTYPE) -> da.Array:
     """The lazy ``aligned`` cube (direction, lamp, channel, y, x) of an archive with ``affine``.
 
     Parameters
@@ -209,7 +214,8 @@ def aligned_cube(archive, *, kernel="cubic", chunk=DEFAULT_CHUNK, dtype="float32
         Interpolation kernel (``KERNELS``; cubic is the measured default).
     chunk : int
         Side (px) of a painting-frame chunk; each chunk holds every direction, lamp and channel.
-    dtype : {"float32", "float16"}
+    dtype : {"float16", "float32"}
+        ``DEFAULT_DTYPE``: float16.
 
     Returns
     -------
@@ -225,7 +231,7 @@ def saturated_cube(archive, *, kernel="cubic", chunk=DEFAULT_CHUNK) -> da.Array:
 
 
 def warp(scanset, archive, *, progress=None, kernel: str = "cubic", chunk: int = DEFAULT_CHUNK,
-         dtype: str = "float32") -> None:
+         dtype: str = DEFAULT_DTYPE) -> None:
     """Stage ``warp``: store ``aligned`` and ``saturated`` (painting frame), block by block, resumably.
 
     Each block is resampled once: a cube of both (``saturated`` as a fourth channel of

@@ -76,8 +76,8 @@ def rotated_archive(tmp_path):
 
 def test_chunked_equals_unchunked_and_nan_outside(rotated_archive):
     archive, raw, affines = rotated_archive
-    whole = aligned_cube(archive, chunk=256).compute()
-    small = aligned_cube(archive, chunk=48)  # ragged: 200 = 4 x 48 + 8, 170 = 3 x 48 + 26
+    whole = aligned_cube(archive, chunk=256, dtype="float32").compute()
+    small = aligned_cube(archive, chunk=48, dtype="float32")  # ragged: 200 = 4 x 48 + 8, 170 = 3 x 48 + 26
     assert small.chunksize == (2, 2, 3, 48, 48)
     np.testing.assert_allclose(small.compute(), whole, rtol=2e-6)
     inside = coverage(affines[1], slice(0, 200), slice(0, 170), (200, 170))
@@ -89,14 +89,23 @@ def test_chunked_equals_unchunked_and_nan_outside(rotated_archive):
 
 def test_reference_direction_is_white_normalised_raw(rotated_archive):
     archive, raw, _ = rotated_archive
-    got = aligned_cube(archive, chunk=64).compute()[0]
+    got = aligned_cube(archive, chunk=64, dtype="float32").compute()[0]  # the arithmetic, before storage rounding
     expected = raw[0] / 40000.0 * signal()[:, :, None, None]
     np.testing.assert_allclose(got, expected, rtol=1e-5)
 
 
+def test_default_dtype_only_rounds_to_float16(rotated_archive):
+    archive, _, _ = rotated_archive
+    stored = aligned_cube(archive, chunk=64).compute()
+    exact = aligned_cube(archive, chunk=64, dtype="float32").compute()
+    assert stored.dtype == np.float16
+    np.testing.assert_array_equal(np.isnan(stored), np.isnan(exact))
+    np.testing.assert_allclose(stored.astype(np.float32), exact, rtol=2.0**-11)  # half a float16 ulp
+
+
 def test_rotated_direction_matches_the_mapped_image(rotated_archive):
     archive, raw, affines = rotated_archive
-    got = aligned_cube(archive, chunk=64).compute()[1, 0, 0]
+    got = aligned_cube(archive, chunk=64, dtype="float32").compute()[1, 0, 0]
     base = raw[1, 0, 0].astype(float) / 40000.0 * signal()[0, 0]
     # compare with the smooth image evaluated at the mapped positions, away from the edges
     r, c = np.mgrid[40:160, 40:130]
@@ -151,7 +160,7 @@ def test_warp_stage_stores_the_lazy_cubes_bit_for_bit_from_one_resampling(rotate
     monkeypatch.setattr(warp_module, "warp_block", real)
     group = zarr.open_group(archive, mode="r")
     aligned, saturated = group["aligned"], group["saturated"]
-    assert aligned.dtype == np.float32 and saturated.dtype == bool
+    assert aligned.dtype == np.float16 and saturated.dtype == bool  # warp.DEFAULT_DTYPE
     assert aligned.chunks == (2, 2, 3, 64, 64) and saturated.chunks == (2, 2, 64, 64)
     np.testing.assert_array_equal(aligned[...], aligned_cube(archive, chunk=64).compute())
     np.testing.assert_array_equal(saturated[...], saturated_cube(archive, chunk=64).compute())

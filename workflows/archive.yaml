@@ -6,7 +6,7 @@ stages:
   ingest:
     chunk: 1024        # rows and columns of a chunk of raw (docs/performance.md)
   register: {}
-  warp: {}             # stores aligned, so that select, normals and reflectance do not warp again
+  warp: {}             # stores aligned (float16), so that select, normals and reflectance do not warp again
   select: {}
   normals: {}
   reflectance: {}
