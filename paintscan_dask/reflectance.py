@@ -4,7 +4,8 @@ Two layers, in this order in the file:
 
 1. Pure NumPy kernels on one tile (no dask): ``combine_observations`` (shading-corrected mean of
    the valid observations of each band, REFERENCE section 2), ``noise_variance`` (sigma^2 of
-   Eq. 6 from the spread of those observations) and ``reflectance_kernel`` (the two, then
+   Eq. 6 from the spread of those observations), ``prior_dof_of`` and ``moderated_count`` (each
+   pixel's noise moderated by its own spread) and ``reflectance_kernel`` (all of it, then
    ``wiener.estimate_reflectance``, the front door to the estimators of ``wiener.METHODS``).
 2. The dask layer: ``reflectance`` and ``rgb_preview`` map the kernels over a cube chunked
    (direction, lamp, channel, ty, tx) with whole stacks per chunk; ``reflectance_stage`` is the
@@ -77,7 +78,11 @@ def _check_stack(aligned, valid, normal, light):
 
 
 def _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading):
-    """Least-squares fit ``o_j = a_j rho`` per pixel, lamp and channel over the usable observations."""
+    """Least-squares fit ``o_j = a_j rho`` per pixel, lamp and channel over the usable observations.
+
+    Returns the observations (float64, zero where not usable), the usable mask, rho (L, 3, y, x)
+    and ``den = sum_j a_j^2`` (L, y, x).
+    """
     aligned, valid = _check_stack(aligned, valid, normal, light)
     obs = aligned.astype(np.float64)
     a = np.broadcast_to(shading_factors(normal, light, incidence_deg), valid.shape)
@@ -88,7 +93,13 @@ def _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading):
     den = np.einsum("dlyx,dlyx->lyx", a, a)
     with np.errstate(invalid="ignore", divide="ignore"):
         rho = np.where(den[:, None] > 0, num / den[:, None], np.nan)
-    return obs, a, use, rho, den
+    return obs, use, rho, den
+
+
+def _bands(rho, aligned):
+    """rho (L, 3, y, x) as lamp-major bands (L*3, y, x) in aligned's float dtype, at least float32
+    (a float16 cube gives float32 bands; integer input float64)."""
+    return rho.reshape(-1, *rho.shape[2:]).astype(np.promote_types(_float_dtype(aligned), np.float32))
 
 
 def combine_observations(aligned, valid, normal=None, light=None, incidence_deg=DEFAULT_INCIDENCE_DEG, *,
@@ -137,9 +148,8 @@ def combine_observations(aligned, valid, normal=None, light=None, incidence_deg=
     >>> rho[:, 0, 0].round(6).tolist(), count[:, 0, 0].tolist()
     ([0.4, 0.4, 0.4], [2.0])
     """
-    _, _, _, rho, den = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
-    dtype = np.promote_types(_float_dtype(aligned), np.float32)  # a float16 cube gives float32 bands
-    return rho.reshape(-1, *rho.shape[2:]).astype(dtype), den.astype(np.float32)
+    _, _, rho, den = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
+    return _bands(rho, aligned), den.astype(np.float32)
 
 
 def _residual_sums(obs, use, rho, den):
@@ -167,7 +177,7 @@ def residual_variances(aligned, valid, normal=None, light=None, incidence_deg=DE
     dof : ndarray (L*3, n)
         ``k - 1`` of each entry (NaN in the padding).
     """
-    obs, _, use, rho, den = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
+    obs, use, rho, den = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
     ss, dof = _residual_sums(obs, use, rho, den)
     s2, dofs = [], []
     for lamp in range(dof.shape[0]):
@@ -291,10 +301,10 @@ def reflectance_kernel(aligned, valid, normal, light, H, *, incidence_deg=DEFAUL
     noise is moderated by its own residuals (``moderated_count``), without it every pixel has
     sigma^2. ``metric_noise``: see ``wiener.estimate_reflectance``.
     """
-    obs, _, use, rho, count = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
+    obs, use, rho, count = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
     if noise_dof is not None:
         count = moderated_count(count, *_residual_sums(obs, use, rho, count), noise, noise_dof)
-    rho = rho.reshape(-1, *rho.shape[2:]).astype(np.promote_types(_float_dtype(aligned), np.float32))
+    rho = _bands(rho, aligned)
     # rho keeps its dtype (float32 from a float32 cube): the estimators compute in float64 (local-wiener
     # partly in float32) either way, and a float32 rho gets its float32 result without a float64 copy
     s = estimate_reflectance(rho, H, method=method, prior=prior, noise=noise, count=count, metric_noise=metric_noise)

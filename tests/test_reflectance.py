@@ -149,7 +149,7 @@ def test_moderated_count_lowers_only_the_pixels_whose_observations_disagree():
     aligned, valid, light = stack_from_rho(rho)
     aligned += sigma * rng.standard_normal(aligned.shape)
     aligned[0, 0, :, 0, 1] *= 1.5  # one observation of lamp 0 off by half, at pixel (0, 1)
-    obs, _, use, fit, count = rf._shading_fit(aligned, valid, None, light, 45.0, rf.MIN_SHADING)
+    obs, use, fit, count = rf._shading_fit(aligned, valid, None, light, 45.0, rf.MIN_SHADING)
     ss, dof = rf._residual_sums(obs, use, fit, count)
     moderated = rf.moderated_count(count, ss, dof, np.full(6, sigma**2), np.full(6, 2.0))
     assert moderated[0, 0, 1] < 0.05 * count[0, 0, 1]  # the spoiled lamp counts for little there
