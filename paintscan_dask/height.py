@@ -5,6 +5,7 @@ Kernels (NumPy, one tile) and a dask layer:
 - ``gradients_from_normals``: ``p = dz/dx = -nx/nz``, ``q = dz/dy = -ny/nz``
   (REFERENCE section 3); holes (NaN normals) are filled with a zero slope.
 - ``dct_poisson``: least-squares integration with Neumann boundaries.
+- ``robust_poisson``: the same, with links that disagree with the rest down-weighted.
 - ``laser_cutoff_mm``, ``laser_correction``: the low frequencies of the laser heights.
 - ``height_dask``: seamless tiled integration (two-level: coarse global solve +
   overlapping fine tiles + raised-cosine blend); ``height_global`` is the same
@@ -19,6 +20,20 @@ slopes averaged onto the links between pixels, ``gx = h (p[r, c] + p[r, c+1]) / 
 the natural (Neumann) boundary, which the DCT-II diagonalises exactly: no
 periodic wrap (Frankot-Chellappa's FFT assumes a periodic tile) and an exact
 answer, up to a constant, for any integrable field. The mean of z is 0.
+
+Robust integration (``robust_poisson``, the default)
+--------------------------------------------------
+A few percent of photometric normals are wrong (a highlight selection missed, a pixel the
+relief changes within), some by tens of degrees; least squares spreads each into a bump of
+up to a few hundred um around it. One round of a Cauchy M-estimator (iteratively reweighted
+least squares) gives every link the weight ``1 / (1 + (r / 2.385 s)^2)`` of its residual r
+in the least-squares solution, with s the painting's robust residual scale (1.4826 MAD of the
+links of the central ``DEFAULT_SCALE_SAMPLE_PX`` square, one s for all tiles), and solves
+again. Measured on a 2048 px painting (seed 8513): mean / max height error 13.2 / 184 um
+with least squares, 10.7 / 160 um with one round, 10.0 / 159 with three (three times the
+time). ``robust_iterations=0`` is plain least squares. Weights are floored at
+``DEFAULT_WEIGHT_FLOOR`` (1e-3): the conjugate gradients then converge in ~100 iterations
+(a lower floor bridges a wrong normal better and converges slower).
 
 Tiling: why the tiles agree
 ---------------------------
@@ -36,6 +51,10 @@ near the border, smooth (tilt, bowl, ...) inside. Both parts are removed:
    the bilinear upsampling of ``z_c - z_cw`` is added. The same coarse
    operator runs on the same coarse data in both, so its discretisation
    error cancels and only the window's missing global context is added.
+   With robust integration each tile weights its links by the residuals of its own
+   window's solve, which near the window's border differ from the whole painting's: the
+   tiles then agree with a global robust solve to 0.35 um RMS at 4k x 4k px
+   (``benchmarks/height_tiling.py``), against 0.007 um for least squares.
 3. *Blend.* Each pinned tile is kept on its chunk plus ``overlap/2`` px; across
    every chunk border a raised-cosine ramp ``w(t) = (1 + sin(pi t / overlap)) / 2``
    (t: signed distance from the border, |t| <= overlap/2) fades one tile into
@@ -94,6 +113,9 @@ INTEGRATORS = ("dct_poisson",)
 DEFAULT_OVERLAP = 128
 DEFAULT_COARSE_MAX_PX = 2048
 DEFAULT_MAX_SLOPE_DEG = 85.0
+DEFAULT_ROBUST_ITERATIONS = 1
+DEFAULT_WEIGHT_FLOOR = 1e-3
+DEFAULT_SCALE_SAMPLE_PX = 1024
 
 
 def _check_choice(name, value, choices):
@@ -161,19 +183,37 @@ def dct_poisson(p, q, *, pitch_mm: float) -> np.ndarray:
     >>> np.round(z[0], 6).tolist()                               # 1 um per 0.1 mm column
     [-2.0, -1.0, 0.0, 1.0, 2.0]
     """
+    return _inverse_laplacian(_adjoint_difference(*_links(p, q, pitch_mm)))
+
+
+def _links(p, q, pitch_mm):
+    """The slopes averaged onto the links between pixels, in um: ``z[:, c+1] - z[:, c]``, ``z[r+1] - z[r]``."""
     p = np.asarray(p, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)
     if p.ndim != 2 or p.shape != q.shape:
         raise ValueError(f"p and q must be one 2-D shape, got {p.shape} and {q.shape}")
     h = float(pitch_mm) * UM_PER_MM
-    rows, cols = p.shape
-    gx = 0.5 * h * (p[:, 1:] + p[:, :-1])  # z[:, c+1] - z[:, c]
-    gy = 0.5 * h * (q[1:, :] + q[:-1, :])
-    div = np.zeros((rows, cols))  # D^T g
+    return 0.5 * h * (p[:, 1:] + p[:, :-1]), 0.5 * h * (q[1:, :] + q[:-1, :])
+
+
+def _differences(z):
+    return z[:, 1:] - z[:, :-1], z[1:, :] - z[:-1, :]
+
+
+def _adjoint_difference(gx, gy):
+    """``D^T g`` of link values: the (negative) divergence on the pixel grid."""
+    rows, cols = gy.shape[0] + 1, gx.shape[1] + 1
+    div = np.zeros((rows, cols))
     div[:, :-1] -= gx
     div[:, 1:] += gx
     div[:-1, :] -= gy
     div[1:, :] += gy
+    return div
+
+
+def _inverse_laplacian(div):
+    """Solve ``D^T D z = div`` with the natural boundary by the DCT-II; the mean of z is 0."""
+    rows, cols = div.shape
     spectrum = fft.dctn(div, type=2, norm="ortho", workers=1)
     ky = 4.0 * np.sin(np.pi * np.arange(rows) / (2 * rows)) ** 2
     kx = 4.0 * np.sin(np.pi * np.arange(cols) / (2 * cols)) ** 2
@@ -182,6 +222,54 @@ def dct_poisson(p, q, *, pitch_mm: float) -> np.ndarray:
     spectrum /= lam
     spectrum[0, 0] = 0.0
     return fft.idctn(spectrum, type=2, norm="ortho", workers=1)
+
+
+def residual_scale_um(p, q, *, pitch_mm: float) -> float:
+    """Robust sigma (um) of the link residuals ``D z - g`` of the least-squares height: 1.4826 MAD."""
+    gx, gy = _links(p, q, pitch_mm)
+    rx, ry = _differences(_inverse_laplacian(_adjoint_difference(gx, gy)))
+    return float(1.4826 * np.median(np.abs(np.concatenate([(rx - gx).ravel(), (ry - gy).ravel()]))))
+
+
+def robust_poisson(p, q, *, pitch_mm: float, scale_um: float | None, iterations: int = DEFAULT_ROBUST_ITERATIONS,
+                   weight_floor: float = DEFAULT_WEIGHT_FLOOR, rtol: float = 1e-5,
+                   maxiter: int = 1000) -> np.ndarray:
+    """Height (um, mean 0) that gives links which disagree with the rest a lower weight (Cauchy M-estimator).
+
+    Starts from ``dct_poisson``; each of ``iterations`` rounds weights every link by
+    ``w = 1 / (1 + (r / (2.385 scale_um))^2)`` (r its residual ``D z - g``; 2.385 gives 95 %
+    efficiency on Gaussian residuals), floored at ``weight_floor`` (the conditioning of the solve),
+    and solves the weighted least squares by conjugate gradients preconditioned with the DCT
+    solver, warm-started from the last round. A wrong slope that the others contradict (curl) is
+    then bridged by its neighbours instead of being spread into a bump; a consistent wall keeps
+    its weight. See Durou, Aujol, Courteille (2009) and Queau et al. (2018).
+    """
+    from scipy.sparse.linalg import LinearOperator, cg
+
+    gx, gy = _links(p, q, pitch_mm)
+    z = _inverse_laplacian(_adjoint_difference(gx, gy))
+    shape = z.shape
+    if iterations <= 0 or scale_um is None or not scale_um > 0:
+        return z
+    c = 2.385 * float(scale_um)
+    operator = (shape[0] * shape[1],) * 2
+    precondition = LinearOperator(operator, matvec=lambda r: _inverse_laplacian(r.reshape(shape)).ravel())
+    for _ in range(int(iterations)):
+        dx, dy = _differences(z)
+        wx = np.maximum(1.0 / (1.0 + ((dx - gx) / c) ** 2), weight_floor)
+        wy = np.maximum(1.0 / (1.0 + ((dy - gy) / c) ** 2), weight_floor)
+
+        def normal_matrix(v, wx=wx, wy=wy):
+            vx, vy = _differences(v.reshape(shape))
+            return _adjoint_difference(wx * vx, wy * vy).ravel()
+
+        z, info = cg(LinearOperator(operator, matvec=normal_matrix), _adjoint_difference(wx * gx, wy * gy).ravel(),
+                     x0=z.ravel(), rtol=rtol, maxiter=maxiter, M=precondition)
+        if info > 0:
+            warnings.warn(f"robust integration: conjugate gradients stopped after {info} iterations "
+                          f"short of rtol={rtol}", RuntimeWarning, stacklevel=2)
+        z = z.reshape(shape)
+    return z - z.mean()
 
 
 def integrate(p, q, *, pitch_mm: float, method: str = "dct_poisson") -> np.ndarray:
@@ -221,7 +309,8 @@ def upsample(coarse, factor: int, shape) -> np.ndarray:
     return along(along(coarse, rows, 0), cols, 1)
 
 
-def pinned_window(p, q, target_coarse, *, pitch_mm: float, coarse_factor: int) -> np.ndarray:
+def pinned_window(p, q, target_coarse, *, pitch_mm: float, coarse_factor: int, scale_um: float | None = None,
+                  iterations: int = 0, weight_floor: float = DEFAULT_WEIGHT_FLOOR) -> np.ndarray:
     """Tile kernel: integrate one window and take its low frequencies from the coarse target.
 
     Parameters
@@ -230,6 +319,9 @@ def pinned_window(p, q, target_coarse, *, pitch_mm: float, coarse_factor: int) -
         Slopes on the window; its top-left pixel sits on a coarse-cell corner.
     target_coarse : (ceil(rows/f), ceil(cols/f)) array_like
         The coarse global height (plus laser correction) on the window's cells.
+    scale_um, iterations, weight_floor
+        The window's own solve is ``robust_poisson`` with these (plain least squares
+        without a scale or with 0 iterations); the coarse one stays least squares.
 
     Returns
     -------
@@ -237,7 +329,7 @@ def pinned_window(p, q, target_coarse, *, pitch_mm: float, coarse_factor: int) -
         ``z_w + upsample(target - z_cw)``: see the module notes.
     """
     f = int(coarse_factor)
-    z = dct_poisson(p, q, pitch_mm=pitch_mm)
+    z = robust_poisson(p, q, pitch_mm=pitch_mm, scale_um=scale_um, iterations=iterations, weight_floor=weight_floor)
     z_cw = dct_poisson(block_mean(p, f), block_mean(q, f), pitch_mm=pitch_mm * f)
     target_coarse = np.asarray(target_coarse, dtype=np.float64)
     if target_coarse.shape != z_cw.shape:
@@ -369,8 +461,9 @@ def default_coarse_factor(shape, *, coarse_max_px: int = DEFAULT_COARSE_MAX_PX) 
 
 def height_global(p, q, *, pitch_mm: float, laser=None, coarse_factor: int | None = None,
                   laser_fusion: str = "residual", cutoff_mm: float | None = None, cutoff_factor: float = 2.0,
-                  smoothing: float = 0.0):
-    """The reference: one in-memory DCT solve of the whole painting, fused like ``height_dask``.
+                  smoothing: float = 0.0, robust_iterations: int = DEFAULT_ROBUST_ITERATIONS, scale_um: float | None = None,
+                  weight_floor: float = DEFAULT_WEIGHT_FLOOR):
+    """The reference: the whole painting solved in memory in one piece, fused like ``height_dask``.
 
     Parameters as in ``height_dask`` (p, q as NumPy arrays). The laser
     correction is built on the same coarse grid as the tiled path.
@@ -379,20 +472,31 @@ def height_global(p, q, *, pitch_mm: float, laser=None, coarse_factor: int | Non
     -------
     height : ndarray (rows, cols) float64, um
     info : dict
-        ``coarse_factor``, ``cutoff_mm``.
+        ``coarse_factor``, ``cutoff_mm``, ``robust_scale_um``.
     """
     _check_choice("laser_fusion", laser_fusion, LASER_FUSIONS)
     p = np.asarray(p, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)
     f = coarse_factor or default_coarse_factor(p.shape)
-    z = dct_poisson(p, q, pitch_mm=pitch_mm)
+    if robust_iterations and scale_um is None:
+        scale_um = residual_scale_um(*central_window(p, q, DEFAULT_SCALE_SAMPLE_PX), pitch_mm=pitch_mm)
+    z = robust_poisson(p, q, pitch_mm=pitch_mm, scale_um=scale_um, iterations=robust_iterations,
+                       weight_floor=weight_floor)
     z_c = dct_poisson(block_mean(p, f), block_mean(q, f), pitch_mm=pitch_mm * f)
     target, cut = coarse_target(z_c, laser, pitch_mm=pitch_mm, coarse_factor=f, fine_shape=p.shape,
                                 fusion=laser_fusion, cutoff_mm=cutoff_mm, cutoff_factor=cutoff_factor,
                                 smoothing=smoothing, fine_heights_at=lambda rc: _bilinear(z, rc))
     if target is not z_c:
         z = z + upsample(target - z_c, f, z.shape)
-    return z, {"coarse_factor": f, "cutoff_mm": cut}
+    return z, {"coarse_factor": f, "cutoff_mm": cut, "robust_scale_um": scale_um}
+
+
+def central_window(p, q, size: int):
+    """The central ``size`` x ``size`` px of both slope maps (NumPy or dask): the residual-scale sample."""
+    rows, cols = p.shape
+    r0, c0 = max(0, (rows - size) // 2), max(0, (cols - size) // 2)
+    window = (slice(r0, r0 + size), slice(c0, c0 + size))
+    return np.asarray(p[window]), np.asarray(q[window])
 
 
 def _ramp(n, b, has_lo, has_hi):
@@ -408,11 +512,11 @@ def _ramp(n, b, has_lo, has_hi):
     return w
 
 
-def _stage_pinned(p, q, target, *, pitch_mm, coarse_factor, halo, blend, core_chunks, block_info=None):
+def _stage_pinned(p, q, target, *, pitch_mm, coarse_factor, halo, blend, core_chunks, robust, block_info=None):
     """map_overlap stage 1: pinned solution of the window, kept on the chunk + ``blend`` px."""
     info = block_info[0]
     loc, nblocks = info["chunk-location"], info["num-chunks"]
-    z = pinned_window(p, q, target, pitch_mm=pitch_mm, coarse_factor=coarse_factor)
+    z = pinned_window(p, q, target, pitch_mm=pitch_mm, coarse_factor=coarse_factor, **robust)
     lo = [loc[a] > 0 for a in range(2)]
     hi = [loc[a] < nblocks[a] - 1 for a in range(2)]
     core = [core_chunks[a][loc[a]] for a in range(2)]
@@ -464,7 +568,9 @@ def _check_layout(chunks, depth, blend, f):
 def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, overlap: int = DEFAULT_OVERLAP,
                 coarse_factor: int | None = None, coarse_max_px: int = DEFAULT_COARSE_MAX_PX,
                 laser_fusion: str = "residual", cutoff_mm: float | None = None, cutoff_factor: float = 2.0,
-                smoothing: float = 0.0, max_slope_deg: float = DEFAULT_MAX_SLOPE_DEG, return_info: bool = False):
+                smoothing: float = 0.0, max_slope_deg: float = DEFAULT_MAX_SLOPE_DEG,
+                robust_iterations: int = DEFAULT_ROBUST_ITERATIONS, weight_floor: float = DEFAULT_WEIGHT_FLOOR,
+                scale_um: float | None = None, return_info: bool = False):
     """Dask layer: seamless tiled height (um) of a whole painting, fused with laser heights.
 
     Parameters
@@ -493,8 +599,15 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
         Smoothing of the thin-plate spline (scipy ``RBFInterpolator``); 0 interpolates.
     max_slope_deg : float
         See ``gradients_from_normals``.
+    robust_iterations : int
+        Rounds of ``robust_poisson`` in every tile (0: plain least squares).
+    weight_floor : float
+        See ``robust_poisson``.
+    scale_um : float, optional
+        Residual scale of the robust weights; default ``residual_scale_um`` of the
+        central ``DEFAULT_SCALE_SAMPLE_PX`` square, one scale for every tile.
     return_info : bool
-        Also return a dict (coarse factor, cut-off, overlap, blend).
+        Also return a dict (coarse factor, cut-off, overlap, blend, robust scale).
 
     Returns
     -------
@@ -537,6 +650,9 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
     pc, qc = da.compute(p.map_blocks(bmean, chunks=coarse_chunks, dtype=np.float64),
                         q.map_blocks(bmean, chunks=coarse_chunks, dtype=np.float64))
     z_c = dct_poisson(pc, qc, pitch_mm=pitch_mm * f)
+    if robust_iterations and scale_um is None:
+        scale_um = residual_scale_um(*central_window(p, q, DEFAULT_SCALE_SAMPLE_PX), pitch_mm=pitch_mm)
+    robust = {"scale_um": scale_um, "iterations": int(robust_iterations), "weight_floor": float(weight_floor)}
 
     def heights_at(rc):
         out = np.empty(len(rc))
@@ -547,7 +663,7 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
             r1, c1 = min(p.shape[0], r0 + 2 * half), min(p.shape[1], c0 + 2 * half)
             pw, qw = da.compute(p[r0:r1, c0:c1], q[r0:r1, c0:c1])
             tw = z_c[r0 // f:-(-r1 // f), c0 // f:-(-c1 // f)]
-            zw = pinned_window(pw, qw, tw, pitch_mm=pitch_mm, coarse_factor=f)
+            zw = pinned_window(pw, qw, tw, pitch_mm=pitch_mm, coarse_factor=f, **robust)
             out[i] = _bilinear(zw, np.array([[r - r0, c - c0]]))[0]
         return out
 
@@ -558,17 +674,19 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
 
     ext_chunks = tuple(tuple(s + blend * (i > 0) + blend * (i < len(sizes) - 1) for i, s in enumerate(sizes))
                        for sizes in p.chunks)
-    token = tokenize(p, q, target, pitch_mm, f, depth)
+    token = tokenize(p, q, target, pitch_mm, f, depth, robust)
     pinned = da.map_overlap(
         _stage_pinned, p, q, target_da, depth=[{0: depth, 1: depth}] * 2 + [{0: depth // f, 1: depth // f}],
         boundary="none", trim=False, chunks=ext_chunks, dtype=np.float64, align_arrays=False,
-        pitch_mm=pitch_mm, coarse_factor=f, halo=depth, blend=blend, core_chunks=p.chunks,
+        pitch_mm=pitch_mm, coarse_factor=f, halo=depth, blend=blend, core_chunks=p.chunks, robust=robust,
         name="paintscan-height-tiles-" + token)
     height = da.map_overlap(
         _stage_blend, pinned, depth={0: blend, 1: blend}, boundary="none", trim=False, chunks=p.chunks,
         dtype=np.float32, blend=blend, core_chunks=p.chunks, name="paintscan-height-" + token)
     if return_info:
-        return height, {"coarse_factor": f, "cutoff_mm": cut, "overlap": depth, "blend_px": 2 * blend}
+        return height, {"coarse_factor": f, "cutoff_mm": cut, "overlap": depth, "blend_px": 2 * blend,
+                        "robust_iterations": int(robust_iterations), "robust_scale_um": scale_um,
+                        "weight_floor": float(weight_floor)}
     return height
 
 
@@ -647,7 +765,8 @@ def synthetic_relief(shape, *, pitch_mm: float, seed: int = 0, n_strokes: int = 
 
 def height_stage(scanset, archive, *, progress=None, overlap: int = DEFAULT_OVERLAP,
                  laser_fusion: str = "residual", cutoff_factor: float = 2.0, smoothing: float = 0.0,
-                 max_slope_deg: float = DEFAULT_MAX_SLOPE_DEG) -> None:
+                 max_slope_deg: float = DEFAULT_MAX_SLOPE_DEG, robust_iterations: int = DEFAULT_ROBUST_ITERATIONS,
+                 weight_floor: float = DEFAULT_WEIGHT_FLOOR) -> None:
     """Stage ``height``: ``height`` (y, x) um, integrated from ``normal`` and fused with the laser points."""
     import xarray as xr
     import zarr
@@ -663,7 +782,8 @@ def height_stage(scanset, archive, *, progress=None, overlap: int = DEFAULT_OVER
         laser = np.column_stack([group[k][...] for k in ("laser_x", "laser_y", "laser_height")])
     height, info = height_dask(normal, pitch_mm=float(group.attrs["pixel_pitch_mm"]), laser=laser,
                                overlap=overlap, laser_fusion=laser_fusion, cutoff_factor=cutoff_factor,
-                               smoothing=smoothing, max_slope_deg=max_slope_deg, return_info=True)
+                               smoothing=smoothing, max_slope_deg=max_slope_deg, robust_iterations=robust_iterations,
+                               weight_floor=weight_floor, return_info=True)
     attrs = {"units": "um", "long_name": "surface height toward the sensor",
              **{k: v for k, v in info.items() if isinstance(v, (int, float, str))}}
     template = xr.Dataset({"height": (("y", "x"), height, attrs)})

@@ -12,10 +12,18 @@ highlights by one of the tests of ``METHODS``:
 ``"lambertian"``
     Per pixel and lamp, a robust Lambertian fit ``I_j = m . l_j`` over the directions
     (``I`` = sum of the lamp's three channels, ``l_j`` the registered light vectors):
-    observations darker than ``dark`` times the pixel's upper quartile are shadows; then, one
-    at a time, the observation with the largest relative residual is dropped while it exceeds
-    ``threshold`` times the local scatter and more than ``min_kept`` remain; finally the
-    neighbours of highlights that are brighter than the fit go too. Works for any lamp geometry.
+    observations darker than ``dark`` times the pixel's upper quartile are shadows; then the
+    largest set of observations that one ``m`` explains within ``threshold`` times the local
+    scatter is kept (``fit="consensus"``, below); finally the neighbours of highlights that are
+    brighter than the fit go too. Works for any lamp geometry.
+
+    The consensus tries the ``m`` through every three observations of a pixel and lamp (56 for
+    eight directions) and keeps the one most observations agree with, as RANSAC does with all
+    its minimal samples. Dropping the worst residual of the full fit one at a time
+    (``fit="backward"``) fails where two highlights pull the first fit: the clean observations
+    then look worst and go, and the highlights stay (measured on a 2048 px painting, seed 8513:
+    such pixels gave the largest height errors; the consensus lowered the mean normal error
+    from 1.80 to 1.56 degrees and the height error from 17.3 / 283 to 13.2 / 184 um mean / max).
 
     The scatter is local because the model error is: on smooth paint the residuals are the
     sensor noise (~0.7 %), but where the relief changes within a pixel each direction, rotated
@@ -32,6 +40,7 @@ scanner" (the seed paper), Eq. 4 and Eq. 9.
 from __future__ import annotations
 
 import inspect
+import itertools
 import warnings
 
 import dask.array as da
@@ -125,7 +134,7 @@ def lambertian_residuals(intensity, light, valid):
 
 
 def lambertian_select(aligned, light, saturated=None, *, threshold=8.0, noise=0.05, dark=0.25, halo=1.0,
-                      halo_px=2, min_kept=4, max_drop=5, scatter_px=5):
+                      halo_px=2, min_kept=4, max_drop=5, scatter_px=5, fit="consensus"):
     """Robust per-pixel Lambertian test; see the module docstring.
 
     Parameters
@@ -154,7 +163,7 @@ def lambertian_select(aligned, light, saturated=None, *, threshold=8.0, noise=0.
     min_kept : int
         Never keep fewer (3 unknowns of Eq. 9, plus one to check them).
     max_drop : int
-        At most this many residual drops per pixel and lamp.
+        At most this many residual drops per pixel and lamp (``fit="backward"``).
     scatter_px : int or None
         Window of the local scatter. Where the relief changes within a pixel, every direction
         resamples it differently, so clean observations scatter about the fit by several times
@@ -163,6 +172,9 @@ def lambertian_select(aligned, light, saturated=None, *, threshold=8.0, noise=0.
         after setting each pixel's two worst observations aside (``SCATTER_TRIM``), never
         below ``noise``. Needs
         2-D blocks; ``None`` uses ``noise`` everywhere.
+    fit : {"consensus", "backward"}
+        How the outliers are found (module docstring). ``estimate_noise`` uses
+        ``"backward"``: it sets exactly one observation aside, then iterates a 3-sigma test.
 
     Returns
     -------
@@ -183,9 +195,15 @@ def lambertian_select(aligned, light, saturated=None, *, threshold=8.0, noise=0.
         scale = local_scatter(intensity, light, valid, spatial, floor=noise, size=scatter_px).reshape(-1)
     bright = np.zeros(valid.shape, bool)
     rel = np.zeros(valid.shape)
+    if fit not in FITS:
+        raise ValueError(f"fit={fit!r}: choose one of {', '.join(map(repr, FITS))}")
     for k in range(n_lamp):
-        rel[:, k], bright[:, k] = _drop_outliers(intensity[:, k], light[:, k], valid[:, k], threshold * scale,
-                                                 min_kept=min_kept, max_drop=max_drop)
+        if fit == "consensus":
+            rel[:, k], bright[:, k] = _consensus(intensity[:, k], light[:, k], valid[:, k], threshold * scale,
+                                                 min_kept=min_kept)
+        else:
+            rel[:, k], bright[:, k] = _drop_outliers(intensity[:, k], light[:, k], valid[:, k], threshold * scale,
+                                                     min_kept=min_kept, max_drop=max_drop)
     valid = valid.reshape(d, n_lamp, *spatial)
     if halo is not None and len(spatial) == 2:
         seeds = bright.reshape(valid.shape)
@@ -197,6 +215,49 @@ def lambertian_select(aligned, light, saturated=None, *, threshold=8.0, noise=0.
             valid &= ~grown
             seeds = seeds | grown
     return valid
+
+
+FITS = ("consensus", "backward")
+
+
+def _consensus(intensity, light, valid, limit, *, min_kept):
+    """Keep the largest set of observations one Lambertian ``m`` explains within ``limit``.
+
+    ``intensity``, ``valid`` (D, P), ``light`` (D, 3), ``limit`` (P,). Each ``m`` through three
+    usable observations (facing the sensor: ``m_z > 0``) is scored by the number of usable
+    observations within ``limit`` (relative residual), ties by their sum of squares; the best
+    set is refitted and topped up to ``min_kept`` with the closest of the rest. Pixels with no
+    such ``m`` keep everything usable. Updates ``valid`` in place; returns the relative
+    residuals of the final fit and the mask of the dropped observations brighter than it.
+    """
+    usable = valid.copy()
+    floor = 0.3 * np.sum(np.where(usable, intensity, 0), axis=0) / np.maximum(usable.sum(axis=0), 1)
+    best_count = np.full(intensity.shape[1], -1)
+    best_cost = np.full(intensity.shape[1], np.inf)
+    best = np.zeros(valid.shape, bool)
+    for trio in map(list, itertools.combinations(range(len(light)), 3)):
+        if abs(np.linalg.det(light[trio])) < 1e-6:
+            continue
+        m = np.linalg.inv(light[trio]) @ np.where(usable[trio], intensity[trio], 0.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rel = (intensity - light @ m) / np.maximum(light @ m, floor)
+        inliers = usable & (np.abs(rel) <= limit)
+        count = inliers.sum(axis=0)
+        cost = np.sum(np.where(inliers, rel * rel, 0.0), axis=0)
+        better = usable[trio].all(axis=0) & (m[2] > 0) & ((count > best_count) | ((count == best_count) & (cost < best_cost)))
+        best_count[better], best_cost[better] = count[better], cost[better]
+        best[:, better] = inliers[:, better]
+    keep = np.where(best_count >= 3, best, usable)
+    rel = _relative_residual(intensity, light, keep)
+    target = np.minimum(min_kept, usable.sum(axis=0))
+    short = np.nonzero(keep.sum(axis=0) < target)[0]
+    while short.size:
+        closest = np.argmin(np.where(usable[:, short] & ~keep[:, short], np.abs(rel[:, short]), np.inf), axis=0)
+        keep[closest, short] = True
+        rel[:, short] = _relative_residual(intensity[:, short], light, keep[:, short])
+        short = short[keep[:, short].sum(axis=0) < target[short]]
+    valid[:] = keep
+    return rel, usable & ~keep & (rel > 0)
 
 
 def _drop_outliers(intensity, light, valid, limit, *, min_kept, max_drop):
@@ -275,11 +336,11 @@ def estimate_noise(aligned, light, saturated=None, *, dark=0.25, iterations=10):
     relative residuals at pixels whose fit keeps at least 5 observations (over-determined by 2).
     """
     valid = lambertian_select(aligned, light, saturated, threshold=0.0, noise=1.0, dark=dark, halo=None,
-                              max_drop=1, scatter_px=None)
+                              max_drop=1, scatter_px=None, fit="backward")
     sigma = _residual_mad(aligned, light, valid)
     for _ in range(iterations):
         valid = lambertian_select(aligned, light, saturated, threshold=3.0, noise=sigma, dark=dark, halo=None,
-                                  scatter_px=None)
+                                  scatter_px=None, fit="backward")
         new = _residual_mad(aligned, light, valid)
         if abs(new - sigma) < 0.02 * sigma:
             return new
@@ -433,7 +494,7 @@ def select(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, thr
     effective = {name: p.default for name, p in inspect.signature(METHODS[method]).parameters.items()
                  if p.kind is p.KEYWORD_ONLY} | params
     attrs = {"units": "1", "long_name": "observation kept by data selection", "method": method,
-             **{k: float(v) for k, v in effective.items() if v is not None}}
+             **{k: v if isinstance(v, str) else float(v) for k, v in effective.items() if v is not None}}
     template = xr.Dataset({"valid": (("direction", "lamp", "y", "x"), valid, attrs)})
     archive_io.declare(archive, template, {"valid": valid.chunksize})
     store_blocks(valid, archive, "valid", progress=progress)

@@ -11,7 +11,8 @@ from scipy import ndimage
 from paintscan_dask.conventions import UM_PER_MM, normals_from_gradients, normals_from_height
 from paintscan_dask.evaluate import height_error_um
 from paintscan_dask.height import (block_mean, dct_poisson, gradients_from_normals, height_dask,
-                                   height_global, laser_cutoff_mm, plot_height, synthetic_relief)
+                                   height_global, laser_cutoff_mm, plot_height, residual_scale_um, robust_poisson,
+                                   synthetic_relief)
 
 PITCH = 0.05  # mm
 
@@ -84,31 +85,35 @@ def noisy_relief(n=1024, seed=0):
     return z, p + 0.2 * err, q
 
 
-def test_tiled_equals_global_within_half_a_micrometre():
+@pytest.mark.parametrize("robust_iterations, chunk, overlap, band_limit", [(0, 256, 64, 1.0), (1, 512, 128, 2.0)],
+                         ids=["least-squares", "robust"])
+def test_tiled_equals_global_within_half_a_micrometre(robust_iterations, chunk, overlap, band_limit):
+    # the robust tiles weight their links by their own window's residuals, which near a window's
+    # border differ from the global ones: measured with the pipeline's chunks and overlap
     z, p, q = noisy_relief(1024)
     assert np.ptp(z) > 300
     with dask.config.set(scheduler="threads"):
-        tiled = height_dask(gradients=(da.from_array(p, chunks=256), da.from_array(q, chunks=256)), pitch_mm=PITCH,
-                            overlap=64, coarse_factor=8).compute()
-    ref, _ = height_global(p, q, pitch_mm=PITCH, coarse_factor=8)
+        tiled = height_dask(gradients=(da.from_array(p, chunks=chunk), da.from_array(q, chunks=chunk)), pitch_mm=PITCH,
+                            overlap=overlap, coarse_factor=8, robust_iterations=robust_iterations).compute()
+    ref, _ = height_global(p, q, pitch_mm=PITCH, coarse_factor=8, robust_iterations=robust_iterations)
     d = tiled - ref
     d -= d.mean()
     band = np.zeros(d.shape, bool)
-    for edge in range(256, 1024, 256):
-        band[edge - 32:edge + 32] = band[:, edge - 32:edge + 32] = True
+    for edge in range(chunk, 1024, chunk):
+        band[edge - overlap // 2:edge + overlap // 2] = band[:, edge - overlap // 2:edge + overlap // 2] = True
     rms, band_max = np.sqrt(np.mean(d * d)), np.abs(d[band]).max()
-    assert rms < 0.5 and band_max < 1.0, (rms, band_max)
+    assert rms < 0.5 and band_max < band_limit, (rms, band_max)
     # no seam: the step across a chunk border is no larger than the reference's own
-    step = np.abs(np.diff(tiled, axis=1)[:, 255])
-    assert np.all(step <= np.abs(np.diff(ref, axis=1)[:, 255]) + 0.5)
+    step = np.abs(np.diff(tiled, axis=1)[:, chunk - 1])
+    assert np.all(step <= np.abs(np.diff(ref, axis=1)[:, chunk - 1]) + 0.5)
 
 
 def test_chunked_equals_unchunked_with_ragged_chunks():
     z, p, q = noisy_relief(360, seed=2)
     one = height_dask(gradients=(da.from_array(p, chunks=-1), da.from_array(q, chunks=-1)), pitch_mm=PITCH,
-                      overlap=32, coarse_factor=4).compute()
+                      overlap=32, coarse_factor=4, robust_iterations=0).compute()
     ragged = height_dask(gradients=(da.from_array(p, chunks=(128, 96)), da.from_array(q, chunks=(128, 96))),
-                         pitch_mm=PITCH, overlap=32, coarse_factor=4)
+                         pitch_mm=PITCH, overlap=32, coarse_factor=4, robust_iterations=0)
     assert ragged.chunks == ((128, 128, 104), (96, 96, 96, 72)) and ragged.dtype == np.float32
     d = ragged.compute() - one
     assert np.sqrt(np.mean((d - d.mean()) ** 2)) < 0.1 and abs(d.mean()) < 0.1
@@ -167,3 +172,19 @@ def test_fig_10_plot(tmp_path):
     import matplotlib.pyplot as plt
 
     plt.close(fig)
+
+
+def test_robust_integration_bridges_wrong_slopes_and_keeps_consistent_ones():
+    z, p, q = bumps((96, 96))
+    exact = robust_poisson(p, q, pitch_mm=PITCH, scale_um=0.05, iterations=2)
+    assert np.allclose(exact - exact.mean(), dct_poisson(p, q, pitch_mm=PITCH), atol=1e-3)
+    rng = np.random.default_rng(0)
+    bad_p, bad_q = p + 0.02 * rng.standard_normal(p.shape), q + 0.02 * rng.standard_normal(q.shape)
+    bad_p[40:42, 50], bad_q[40:42, 50] = 9.0, -4.0  # two wrong normals, 84 degrees off
+    scale = residual_scale_um(bad_p, bad_q, pitch_mm=PITCH)
+    plain = dct_poisson(bad_p, bad_q, pitch_mm=PITCH)
+    robust = robust_poisson(bad_p, bad_q, pitch_mm=PITCH, scale_um=scale, iterations=2)
+    err = {name: np.abs((h - h.mean()) - (z - z.mean())) for name, h in [("plain", plain), ("robust", robust)]}
+    assert err["plain"].max() > 100  # least squares spreads the two into a bump
+    assert err["robust"].mean() < 0.3 * err["plain"].mean()
+    assert (err["robust"] > 10).sum() < 0.1 * (err["plain"] > 10).sum()

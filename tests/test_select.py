@@ -142,3 +142,27 @@ def test_stored_with_halo_reads_what_overlap_would(tmp_path):
     assert haloed.chunks == expected.chunks
     np.testing.assert_array_equal(haloed.compute(), expected.compute())
     np.testing.assert_array_equal(da.overlap.trim_internal(haloed, {2: 3, 3: 3}, boundary="none").compute(), data)
+
+
+def test_consensus_keeps_the_clean_observations_where_two_highlights_pull_the_first_fit():
+    # one lamp, a pixel tilted 14 degrees, highlights of 5x and 1.7x its diffuse level in the two
+    # directions facing the lamp (the case measured on a 2048 px painting, seed 8513)
+    light = lights([0.0])
+    normal = np.array([0.245, -0.092, 0.965])
+    diffuse = 0.3 * light[:, 0] @ normal
+    peak = np.argmax(diffuse)
+    spoiled = np.zeros(8, bool)
+    spoiled[[peak, (peak + 1) % 8]] = True
+    intensity = diffuse * np.where(np.arange(8) == peak, 5.0, 1.0) * np.where(np.arange(8) == (peak + 1) % 8, 1.7, 1.0)
+    aligned = np.repeat((intensity / 3)[:, None, None, None, None], 3, axis=2).astype(np.float32)
+    kept = {fit: lambertian_select(aligned, light, noise=0.01, halo=None, scatter_px=None, fit=fit)[:, 0, 0, 0]
+            for fit in ("consensus", "backward")}
+    np.testing.assert_array_equal(kept["consensus"], ~spoiled)
+    assert kept["backward"][spoiled].any()  # the failure the consensus exists for
+
+
+def test_fit_must_be_known():
+    light = lights([0.0])
+    aligned, _, _ = scene(light, shape=(4, 4))
+    with pytest.raises(ValueError, match="fit="):
+        lambertian_select(aligned, light, fit="median")
