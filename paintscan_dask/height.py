@@ -232,7 +232,7 @@ def residual_scale_um(p, q, *, pitch_mm: float) -> float:
 
 
 def robust_poisson(p, q, *, pitch_mm: float, scale_um: float | None, iterations: int = DEFAULT_ROBUST_ITERATIONS,
-                   weight_floor: float = DEFAULT_WEIGHT_FLOOR, rtol: float = 1e-5,
+                   weight_floor: float = DEFAULT_WEIGHT_FLOOR, rtol: float = 1e-4,
                    maxiter: int = 1000) -> np.ndarray:
     """Height (um, mean 0) that gives links which disagree with the rest a lower weight (Cauchy M-estimator).
 

@@ -223,18 +223,38 @@ FITS = ("consensus", "backward")
 def _consensus(intensity, light, valid, limit, *, min_kept):
     """Keep the largest set of observations one Lambertian ``m`` explains within ``limit``.
 
-    ``intensity``, ``valid`` (D, P), ``light`` (D, 3), ``limit`` (P,). Each ``m`` through three
+    ``intensity``, ``valid`` (D, P), ``light`` (D, 3), ``limit`` (P,). Pixels whose least-squares
+    fit explains every usable observation keep them all. Elsewhere each ``m`` through three
     usable observations (facing the sensor: ``m_z > 0``) is scored by the number of usable
     observations within ``limit`` (relative residual), ties by their sum of squares; the best
-    set is refitted and topped up to ``min_kept`` with the closest of the rest. Pixels with no
-    such ``m`` keep everything usable. Updates ``valid`` in place; returns the relative
+    set is refitted and topped up to ``min_kept`` with the closest of the rest (pixels with no
+    such ``m`` keep everything usable). Updates ``valid`` in place; returns the relative
     residuals of the final fit and the mask of the dropped observations brighter than it.
     """
     usable = valid.copy()
+    rel = _relative_residual(intensity, light, usable)
+    doubt = np.nonzero(np.any(usable & (np.abs(rel) > limit), axis=0))[0]
+    if doubt.size:
+        keep = _best_consensus(intensity[:, doubt], light, usable[:, doubt], limit[doubt])
+        rel[:, doubt] = _relative_residual(intensity[:, doubt], light, keep)
+        target = np.minimum(min_kept, usable[:, doubt].sum(axis=0))
+        short = np.nonzero(keep.sum(axis=0) < target)[0]
+        while short.size:
+            columns = doubt[short]
+            closest = np.argmin(np.where(usable[:, columns] & ~keep[:, short], np.abs(rel[:, columns]), np.inf), axis=0)
+            keep[closest, short] = True
+            rel[:, columns] = _relative_residual(intensity[:, columns], light, keep[:, short])
+            short = short[keep[:, short].sum(axis=0) < target[short]]
+        valid[:, doubt] = keep
+    return rel, usable & ~valid & (rel > 0)
+
+
+def _best_consensus(intensity, light, usable, limit):
+    """(D, P) the inliers of the best three-observation fit of each pixel (``_consensus``)."""
     floor = 0.3 * np.sum(np.where(usable, intensity, 0), axis=0) / np.maximum(usable.sum(axis=0), 1)
     best_count = np.full(intensity.shape[1], -1)
     best_cost = np.full(intensity.shape[1], np.inf)
-    best = np.zeros(valid.shape, bool)
+    best = np.zeros(usable.shape, bool)
     for trio in map(list, itertools.combinations(range(len(light)), 3)):
         if abs(np.linalg.det(light[trio])) < 1e-6:
             continue
@@ -247,17 +267,7 @@ def _consensus(intensity, light, valid, limit, *, min_kept):
         better = usable[trio].all(axis=0) & (m[2] > 0) & ((count > best_count) | ((count == best_count) & (cost < best_cost)))
         best_count[better], best_cost[better] = count[better], cost[better]
         best[:, better] = inliers[:, better]
-    keep = np.where(best_count >= 3, best, usable)
-    rel = _relative_residual(intensity, light, keep)
-    target = np.minimum(min_kept, usable.sum(axis=0))
-    short = np.nonzero(keep.sum(axis=0) < target)[0]
-    while short.size:
-        closest = np.argmin(np.where(usable[:, short] & ~keep[:, short], np.abs(rel[:, short]), np.inf), axis=0)
-        keep[closest, short] = True
-        rel[:, short] = _relative_residual(intensity[:, short], light, keep[:, short])
-        short = short[keep[:, short].sum(axis=0) < target[short]]
-    valid[:] = keep
-    return rel, usable & ~keep & (rel > 0)
+    return np.where(best_count >= 3, best, usable)
 
 
 def _drop_outliers(intensity, light, valid, limit, *, min_kept, max_drop):
