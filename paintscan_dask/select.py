@@ -22,8 +22,10 @@ highlights by one of the tests of ``METHODS``:
     its minimal samples. Dropping the worst residual of the full fit one at a time
     (``fit="backward"``) fails where two highlights pull the first fit: the clean observations
     then look worst and go, and the highlights stay (measured on a 2048 px painting, seed 8513:
-    such pixels gave the largest height errors; the consensus lowered the mean normal error
-    from 1.80 to 1.56 degrees and the height error from 17.3 / 283 to 13.2 / 184 um mean / max).
+    such pixels gave the largest height errors; the consensus, there run on every pixel, lowered
+    the mean normal error from 1.80 to 1.56 degrees and the least-squares height error from
+    17.3 / 283 to 13.2 / 184 um mean / max). It runs only where the least-squares fit leaves an
+    outlier: 1.6x the time of the backward test per block instead of 3.3x (``docs/performance.md``).
 
     The scatter is local because the model error is: on smooth paint the residuals are the
     sensor noise (~0.7 %), but where the relief changes within a pixel each direction, rotated
