@@ -51,10 +51,11 @@ near the border, smooth (tilt, bowl, ...) inside. Both parts are removed:
    the bilinear upsampling of ``z_c - z_cw`` is added. The same coarse
    operator runs on the same coarse data in both, so its discretisation
    error cancels and only the window's missing global context is added.
-   With robust integration each tile weights its links by the residuals of its own
-   window's solve, which near the window's border differ from the whole painting's: the
-   tiles then agree with a global robust solve to 0.35 um RMS at 4k x 4k px
-   (``benchmarks/height_tiling.py``), against 0.007 um for least squares.
+   With robust integration the window's own solve is weighted but the coarse one is not,
+   so the coarse correction no longer cancels exactly: the tiles agree with a global
+   robust solve to 0.35 um RMS at 4k x 4k px (``benchmarks/height_tiling.py``), against
+   0.007 um for least squares. (A window solved with the global solve's own weights
+   agrees worse, 0.82 against 0.30 um RMS on a 640 px window: the weights are not it.)
 3. *Blend.* Each pinned tile is kept on its chunk plus ``overlap/2`` px; across
    every chunk border a raised-cosine ramp ``w(t) = (1 + sin(pi t / overlap)) / 2``
    (t: signed distance from the border, |t| <= overlap/2) fades one tile into
@@ -100,6 +101,8 @@ from __future__ import annotations
 
 import warnings
 
+import dask
+import dask.array as da
 import numpy as np
 from scipy import fft, ndimage
 
@@ -496,6 +499,8 @@ def central_window(p, q, size: int):
     rows, cols = p.shape
     r0, c0 = max(0, (rows - size) // 2), max(0, (cols - size) // 2)
     window = (slice(r0, r0 + size), slice(c0, c0 + size))
+    if isinstance(p, da.Array):
+        return da.compute(p[window], q[window])
     return np.asarray(p[window]), np.asarray(q[window])
 
 
@@ -615,7 +620,6 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
         Height in um, chunked like the input. Building it runs the coarse
         global solve (a small computation: block means of the slopes) now.
     """
-    import dask.array as da
     from dask.base import tokenize
 
     _check_choice("laser_fusion", laser_fusion, LASER_FUSIONS)
@@ -654,18 +658,20 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
         scale_um = residual_scale_um(*central_window(p, q, DEFAULT_SCALE_SAMPLE_PX), pitch_mm=pitch_mm)
     robust = {"scale_um": scale_um, "iterations": int(robust_iterations), "weight_floor": float(weight_floor)}
 
+    def height_at(pw, qw, tw, r, c):
+        zw = pinned_window(pw, qw, tw, pitch_mm=pitch_mm, coarse_factor=f, **robust)
+        return _bilinear(zw, np.array([[r, c]]))[0]
+
     def heights_at(rc):
-        out = np.empty(len(rc))
         half = max(256, 2 * depth)
-        for i, (r, c) in enumerate(rc):
+        points = []
+        for r, c in rc:  # one pinned window around each point, all computed together
             r0 = max(0, int((r - half) // f) * f)
             c0 = max(0, int((c - half) // f) * f)
             r1, c1 = min(p.shape[0], r0 + 2 * half), min(p.shape[1], c0 + 2 * half)
-            pw, qw = da.compute(p[r0:r1, c0:c1], q[r0:r1, c0:c1])
             tw = z_c[r0 // f:-(-r1 // f), c0 // f:-(-c1 // f)]
-            zw = pinned_window(pw, qw, tw, pitch_mm=pitch_mm, coarse_factor=f, **robust)
-            out[i] = _bilinear(zw, np.array([[r - r0, c - c0]]))[0]
-        return out
+            points.append(dask.delayed(height_at)(p[r0:r1, c0:c1], q[r0:r1, c0:c1], tw, r - r0, c - c0))
+        return np.array(dask.compute(*points), dtype=np.float64)
 
     target, cut = coarse_target(z_c, laser, pitch_mm=pitch_mm, coarse_factor=f, fine_shape=p.shape,
                                 fusion=laser_fusion, cutoff_mm=cutoff_mm, cutoff_factor=cutoff_factor,

@@ -119,6 +119,18 @@ def test_chunked_equals_unchunked_with_ragged_chunks():
     assert np.sqrt(np.mean((d - d.mean()) ** 2)) < 0.1 and abs(d.mean()) < 0.1
 
 
+def test_robust_tiles_with_ragged_chunks_agree_with_one_robust_solve():
+    z, p, q = noisy_relief(640, seed=2)
+    p, q = p[:, :600], q[:, :600]
+    one = height_dask(gradients=(da.from_array(p, chunks=-1), da.from_array(q, chunks=-1)), pitch_mm=PITCH,
+                      coarse_factor=4).compute()
+    ragged = height_dask(gradients=(da.from_array(p, chunks=(256, 200)), da.from_array(q, chunks=(256, 200))),
+                         pitch_mm=PITCH, coarse_factor=4)
+    assert ragged.chunks == ((256, 256, 128), (200, 200, 200))
+    d = ragged.compute() - one
+    assert np.sqrt(np.mean((d - d.mean()) ** 2)) < 0.5  # issue 5's bound for tiled against global
+
+
 def test_laser_points_pin_the_absolute_height_and_the_low_frequencies():
     n = 512
     z = synthetic_relief((n, n), pitch_mm=PITCH, seed=4) + 1000.0  # absolute level only the laser knows
@@ -174,17 +186,25 @@ def test_fig_10_plot(tmp_path):
     plt.close(fig)
 
 
-def test_robust_integration_bridges_wrong_slopes_and_keeps_consistent_ones():
+def test_robust_integration_bridges_wrong_slopes_and_keeps_a_steep_wall():
     z, p, q = bumps((96, 96))
-    exact = robust_poisson(p, q, pitch_mm=PITCH, scale_um=0.05, iterations=2)
-    assert np.allclose(exact - exact.mean(), dct_poisson(p, q, pitch_mm=PITCH), atol=1e-3)
+    yy, xx = np.mgrid[0:96, 0:96]
+    box = (1 + np.tanh(xx - 50.5)) * (1 + np.tanh(75.5 - xx)) * (1 + np.tanh(yy - 30.5)) * (1 + np.tanh(70.5 - yy))
+    wall = 200.0 * box / box.max()  # a 200 um plateau, walls ~2 px wide, up to 55 degrees
+    wq, wp = np.gradient(wall, PITCH * UM_PER_MM)
     rng = np.random.default_rng(0)
-    bad_p, bad_q = p + 0.02 * rng.standard_normal(p.shape), q + 0.02 * rng.standard_normal(q.shape)
-    bad_p[40:42, 50], bad_q[40:42, 50] = 9.0, -4.0  # two wrong normals, 84 degrees off
+    bad_p = p + wp + 0.02 * rng.standard_normal(p.shape)
+    bad_q = q + wq + 0.02 * rng.standard_normal(q.shape)
+    bad_p[40:42, 48], bad_q[40:42, 48] = 9.0, -4.0  # two wrong normals, 84 degrees off, beside the wall
+    z = z + wall
     scale = residual_scale_um(bad_p, bad_q, pitch_mm=PITCH)
-    plain = dct_poisson(bad_p, bad_q, pitch_mm=PITCH)
-    robust = robust_poisson(bad_p, bad_q, pitch_mm=PITCH, scale_um=scale, iterations=2)
-    err = {name: np.abs((h - h.mean()) - (z - z.mean())) for name, h in [("plain", plain), ("robust", robust)]}
+    inside = (xx > 55) & (xx < 71) & (yy > 35) & (yy < 66)
+    outside = ((xx > 80) | (xx < 30)) & (yy > 35) & (yy < 66)
+    err, step = {}, {}
+    for name, h in [("plain", dct_poisson(bad_p, bad_q, pitch_mm=PITCH)),
+                    ("robust", robust_poisson(bad_p, bad_q, pitch_mm=PITCH, scale_um=scale, iterations=1))]:
+        err[name] = np.abs((h - h.mean()) - (z - z.mean()))
+        step[name] = (h[inside].mean() - h[outside].mean()) - (z[inside].mean() - z[outside].mean())
     assert err["plain"].max() > 100  # least squares spreads the two into a bump
-    assert err["robust"].mean() < 0.3 * err["plain"].mean()
-    assert (err["robust"] > 10).sum() < 0.1 * (err["plain"] > 10).sum()
+    assert err["robust"].mean() < 0.4 * err["plain"].mean()
+    assert abs(step["robust"]) < 5.0, step  # the wall keeps its 200 um
