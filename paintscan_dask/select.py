@@ -54,6 +54,7 @@ from scipy import ndimage
 from . import archive as archive_io
 from .blockstore import store_blocks
 from .observations import is_stored, stored_with_halo
+from .warp import DEFAULT_KERNEL
 from .errors import PaintscanError
 
 
@@ -161,7 +162,8 @@ def lambertian_select(aligned, light, saturated=None, *, threshold=8.0, noise=0.
         it off.
     halo_px : int
         Rounds of that growth: how far (px) the halo reaches from a highlight's core. The
-        default is the reach of the warp's cubic kernel, over which it spreads a highlight.
+        default covers the reach of the warp kernels (1 px linear, 2 px cubic), over which
+        they spread a highlight.
     min_kept : int
         Never keep fewer (3 unknowns of Eq. 9, plus one to check them).
     max_drop : int
@@ -481,7 +483,7 @@ def central_block(cube, size):
 
 
 def select(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, threshold: float | None = None,
-           dark: float = 0.25, halo: float | None = 1.0, kernel: str = "cubic", chunk: int = 512,
+           dark: float = 0.25, halo: float | None = 1.0, kernel: str = DEFAULT_KERNEL, chunk: int = 512,
            noise_sample_px: int = 256) -> None:
     """Stage ``select``: store ``valid`` (direction, lamp, y, x).
 

@@ -36,6 +36,13 @@ position error."""
 SUPPORT_PX = {"linear": 1, "cubic": 12, "quintic": 16}
 """Margin (px) read around a window: the kernel's reach, or for the splines the decay of
 their prefilter (pole 0.27 for cubic: 0.27^12 < 1e-6), so that chunks agree to float32."""
+DEFAULT_KERNEL = "linear"
+"""The default: photometric stereo needs each resampled observation to be a convex mixture of the
+scan pixels around it. The cubic spline is the more accurate interpolator of smooth images, but its
+negative lobes ring at stroke walls, where the shading changes within a pixel, into mixtures no
+normal explains: on the 2048 px development paintings (seeds 8513, 8601) linear lowered the mean
+normal error from 1.57 / 2.22 to 1.26 / 1.52 degrees, the mean height error from 11.6 / 18.3 to
+9.2 / 12.1 um and the reflectance RMSE from 0.0228 / 0.0210 to 0.0216 / 0.0206 (``docs/method.md``)."""
 DTYPES = ("float32", "float16")
 DEFAULT_DTYPE = "float16"
 """Dtype of ``aligned``. float16 keeps 11 significant bits (relative rounding <= 2.4e-4, against ~1 % of
@@ -95,7 +102,7 @@ def coverage(affine, rows, cols, scan_shape):
     return (x >= 0) & (x <= scan_shape[1] - 1) & (y >= 0) & (y <= scan_shape[0] - 1)
 
 
-def resample(values, matrix, shape, *, kernel="cubic"):
+def resample(values, matrix, shape, *, kernel=DEFAULT_KERNEL):
     """Resample planes ``values`` (..., h, w) at ``matrix`` (output pixel (x, y) -> input pixel), float32.
 
     Source positions are computed in float64; outside the input, the nearest edge value.
@@ -110,7 +117,7 @@ def resample(values, matrix, shape, *, kernel="cubic"):
     return np.stack(out).astype(np.float32).reshape(*lead, *shape)
 
 
-def warp_block(raw, white, signal, affine, rows, cols, scan_shape, *, kernel="cubic"):
+def warp_block(raw, white, signal, affine, rows, cols, scan_shape, *, kernel=DEFAULT_KERNEL):
     """White-normalised values and saturation of one direction on one painting-frame block.
 
     Parameters
@@ -203,7 +210,7 @@ def _cube(archive, what, kernel, chunk, dtype):
                          meta=np.empty((0,) * (len(lead) + 2), dtype=out_dtype))
 
 
-def aligned_cube(archive, *, kernel="cubic", chunk=DEFAULT_CHUNK, dtype=DEFAULT_DTYPE) -> da.Array:
+def aligned_cube(archive, *, kernel=DEFAULT_KERNEL, chunk=DEFAULT_CHUNK, dtype=DEFAULT_DTYPE) -> da.Array:
     """The lazy ``aligned`` cube (direction, lamp, channel, y, x) of an archive with ``affine``.
 
     Parameters
@@ -211,7 +218,7 @@ def aligned_cube(archive, *, kernel="cubic", chunk=DEFAULT_CHUNK, dtype=DEFAULT_
     archive : path
         Holds ``raw``, ``white_raw``, ``responses``, ``white_reflectance`` and ``affine``.
     kernel : {"linear", "cubic", "quintic"}
-        Interpolation kernel (``KERNELS``; cubic is the measured default).
+        Interpolation kernel (``KERNELS``; ``DEFAULT_KERNEL``).
     chunk : int
         Side (px) of a painting-frame chunk; each chunk holds every direction, lamp and channel.
     dtype : {"float16", "float32"}
@@ -225,12 +232,12 @@ def aligned_cube(archive, *, kernel="cubic", chunk=DEFAULT_CHUNK, dtype=DEFAULT_
     return _cube(archive, "aligned", kernel, chunk, dtype)
 
 
-def saturated_cube(archive, *, kernel="cubic", chunk=DEFAULT_CHUNK) -> da.Array:
+def saturated_cube(archive, *, kernel=DEFAULT_KERNEL, chunk=DEFAULT_CHUNK) -> da.Array:
     """The lazy bool cube (direction, lamp, y, x): the warp of that pixel touched a saturated scan pixel."""
     return _cube(archive, "saturated", kernel, chunk, "float32")
 
 
-def warp(scanset, archive, *, progress=None, kernel: str = "cubic", chunk: int = DEFAULT_CHUNK,
+def warp(scanset, archive, *, progress=None, kernel: str = DEFAULT_KERNEL, chunk: int = DEFAULT_CHUNK,
          dtype: str = DEFAULT_DTYPE) -> None:
     """Stage ``warp``: store ``aligned`` and ``saturated`` (painting frame), block by block, resumably.
 

@@ -105,7 +105,8 @@ def test_default_dtype_only_rounds_to_float16(rotated_archive):
 
 def test_rotated_direction_matches_the_mapped_image(rotated_archive):
     archive, raw, affines = rotated_archive
-    got = aligned_cube(archive, chunk=64, dtype="float32").compute()[1, 0, 0]
+    # the cubic spline, accurate on this smooth image, so that the bound tests the geometry
+    got = aligned_cube(archive, chunk=64, dtype="float32", kernel="cubic").compute()[1, 0, 0]
     base = raw[1, 0, 0].astype(float) / 40000.0 * signal()[0, 0]
     # compare with the smooth image evaluated at the mapped positions, away from the edges
     r, c = np.mgrid[40:160, 40:130]
