@@ -41,8 +41,8 @@ DEFAULT_KERNEL = "linear"
 scan pixels around it. The cubic spline is the more accurate interpolator of smooth images, but its
 negative lobes ring at stroke walls, where the shading changes within a pixel, into mixtures no
 normal explains: on the 2048 px development paintings (seeds 8513, 8601) linear lowered the mean
-normal error from 1.57 / 2.22 to 1.26 / 1.52 degrees, the mean height error from 11.6 / 18.3 to
-9.2 / 12.1 um and the reflectance RMSE from 0.0228 / 0.0210 to 0.0216 / 0.0206 (``docs/method.md``)."""
+normal error from 1.57 / 2.22 to 1.26 / 1.52 degrees and the mean height error from 11.6 / 18.3 to
+9.2 / 12.1 um (``docs/method.md``)."""
 DTYPES = ("float32", "float16")
 DEFAULT_DTYPE = "float16"
 """Dtype of ``aligned``. float16 keeps 11 significant bits (relative rounding <= 2.4e-4, against ~1 % of
