@@ -11,6 +11,7 @@ share of clean observations it drops. Prints one table row per case and directio
 from __future__ import annotations
 
 import argparse
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -33,8 +34,9 @@ def make_case(root, *, size, seed, geometry):
     if not (scans / "truth.zarr" / "zarr.json").is_file():
         simulate_scanset(scans, size=size, seed=seed, geometry=geometry)
     archive = Path(root) / f"a{size}-{seed}-{geometry}.zarr"
-    if not archive.exists():
-        run(scans, archive, workflow=Workflow(name="ingest", stages={"ingest": {}}))
+    if archive.exists():  # a finished warp or select would be skipped, not measured
+        shutil.rmtree(archive)
+    run(scans, archive, workflow=Workflow(name="ingest", stages={"ingest": {}}))
     return scans, archive
 
 
