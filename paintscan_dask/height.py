@@ -32,8 +32,10 @@ links of the central ``DEFAULT_SCALE_SAMPLE_PX`` square, one s for all tiles), a
 again. Measured on a 2048 px painting (seed 8513): mean / max height error 13.2 / 184 um
 with least squares, 10.7 / 160 um with one round, 10.0 / 159 with three (three times the
 time). ``robust_iterations=0`` is plain least squares. Weights are floored at
-``DEFAULT_WEIGHT_FLOOR`` (1e-3): the conjugate gradients then converge in ~100 iterations
-(a lower floor bridges a wrong normal better and converges slower).
+``DEFAULT_WEIGHT_FLOOR`` (1e-5), for the conditioning of the conjugate gradients only: a
+higher floor lets a wrong normal pull its neighbours (seed 8621 with the linear warp, largest
+height error same side / opposite: 162 / 126 um at 1e-3, 151 / 119 at 1e-4, 142 / 117 at
+1e-5, means unchanged; about twice the time of 1e-3).
 
 Tiling: why the tiles agree
 ---------------------------
@@ -117,7 +119,7 @@ DEFAULT_OVERLAP = 128
 DEFAULT_COARSE_MAX_PX = 2048
 DEFAULT_MAX_SLOPE_DEG = 85.0
 DEFAULT_ROBUST_ITERATIONS = 1
-DEFAULT_WEIGHT_FLOOR = 1e-3
+DEFAULT_WEIGHT_FLOOR = 1e-5
 DEFAULT_SCALE_SAMPLE_PX = 1024
 
 
