@@ -232,7 +232,7 @@ def _inverse_laplacian(div):
 def residual_scale_um(p, q, *, pitch_mm: float) -> float:
     """Robust sigma (um) of the link residuals ``D z - g`` of the least-squares height: 1.4826 MAD."""
     gx, gy = _links(p, q, pitch_mm)
-    rx, ry = _differences(_inverse_laplacian(_adjoint_difference(gx, gy)))
+    rx, ry = _differences(dct_poisson(p, q, pitch_mm=pitch_mm))
     return float(1.4826 * np.median(np.abs(np.concatenate([(rx - gx).ravel(), (ry - gy).ravel()]))))
 
 
@@ -484,7 +484,7 @@ def height_global(p, q, *, pitch_mm: float, laser=None, coarse_factor: int | Non
     q = np.asarray(q, dtype=np.float64)
     f = coarse_factor or default_coarse_factor(p.shape)
     if robust_iterations and scale_um is None:
-        scale_um = residual_scale_um(*central_window(p, q, DEFAULT_SCALE_SAMPLE_PX), pitch_mm=pitch_mm)
+        scale_um = sample_residual_scale(p, q, pitch_mm=pitch_mm)
     z = robust_poisson(p, q, pitch_mm=pitch_mm, scale_um=scale_um, iterations=robust_iterations,
                        weight_floor=weight_floor)
     z_c = dct_poisson(block_mean(p, f), block_mean(q, f), pitch_mm=pitch_mm * f)
@@ -496,14 +496,13 @@ def height_global(p, q, *, pitch_mm: float, laser=None, coarse_factor: int | Non
     return z, {"coarse_factor": f, "cutoff_mm": cut, "robust_scale_um": scale_um}
 
 
-def central_window(p, q, size: int):
-    """The central ``size`` x ``size`` px of both slope maps (NumPy or dask): the residual-scale sample."""
+def sample_residual_scale(p, q, *, pitch_mm: float, size: int = DEFAULT_SCALE_SAMPLE_PX) -> float:
+    """``residual_scale_um`` of the central ``size`` x ``size`` px of the slope maps (NumPy or dask)."""
     rows, cols = p.shape
     r0, c0 = max(0, (rows - size) // 2), max(0, (cols - size) // 2)
     window = (slice(r0, r0 + size), slice(c0, c0 + size))
-    if isinstance(p, da.Array):
-        return da.compute(p[window], q[window])
-    return np.asarray(p[window]), np.asarray(q[window])
+    pw, qw = da.compute(p[window], q[window]) if isinstance(p, da.Array) else (p[window], q[window])
+    return residual_scale_um(pw, qw, pitch_mm=pitch_mm)
 
 
 def _ramp(n, b, has_lo, has_hi):
@@ -657,7 +656,7 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
                         q.map_blocks(bmean, chunks=coarse_chunks, dtype=np.float64))
     z_c = dct_poisson(pc, qc, pitch_mm=pitch_mm * f)
     if robust_iterations and scale_um is None:
-        scale_um = residual_scale_um(*central_window(p, q, DEFAULT_SCALE_SAMPLE_PX), pitch_mm=pitch_mm)
+        scale_um = sample_residual_scale(p, q, pitch_mm=pitch_mm)
     robust = {"scale_um": scale_um, "iterations": int(robust_iterations), "weight_floor": float(weight_floor)}
 
     def height_at(pw, qw, tw, r, c):
