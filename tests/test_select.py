@@ -8,8 +8,8 @@ import pytest
 
 from paintscan_dask.conventions import light_vector
 from paintscan_dask.errors import PaintscanError
-from paintscan_dask.select import (METHODS, estimate_noise, lambertian_select, ratio_select, select_observations,
-                                   valid_cube)
+from paintscan_dask.select import (METHODS, estimate_noise, lambertian_select, median_over_directions, ratio_select,
+                                   select_observations, valid_cube)
 
 DIRECTIONS = np.arange(0, 360, 45.0)
 
@@ -166,3 +166,15 @@ def test_fit_must_be_known():
     aligned, _, _ = scene(light, shape=(4, 4))
     with pytest.raises(ValueError, match="fit="):
         lambertian_select(aligned, light, fit="median")
+
+
+def test_median_over_directions_is_nanmedian():
+    rng = np.random.default_rng(3)
+    values = rng.normal(size=(16, 40, 30))
+    valid = rng.random(values.shape) < 0.6
+    valid[:, 0, 0] = False  # nothing valid: NaN
+    valid[:, 0, 1] = np.arange(16) == 5  # one value
+    with pytest.warns(RuntimeWarning, match="All-NaN"):
+        expected = np.nanmedian(np.where(valid, values, np.nan), axis=0)
+    np.testing.assert_array_equal(median_over_directions(values, valid), expected)
+    assert np.isnan(expected[0, 0]) and expected[0, 1] == values[5, 0, 1]
