@@ -199,3 +199,23 @@ def test_metrics_and_the_fig_9_colour_map():
     rgb = normal_map_rgb(normal)
     assert rgb.shape == (32, 32, 3) and np.all(rgb[~np.isfinite(normal[0])] == 0)
     assert normal_map_legend(33).shape == (33, 33, 3)
+
+
+def test_closed_form_3x3_eigen_and_solve_match_lapack():
+    from paintscan_dask.normals import _eigenvalues3, _null_vector3, _solve3
+    rng = np.random.default_rng(11)
+    X = rng.normal(size=(2000, 3, 3))
+    S = X @ X.transpose(0, 2, 1)
+    S[:500] = X[:500, :, :2] @ X[:500, :, :2].transpose(0, 2, 1)  # rank 2: smallest eigenvalue 0 (coplanar lights)
+    S[500] = 2.5 * np.eye(3)  # all three equal
+    expected = np.linalg.eigvalsh(S)
+    got = _eigenvalues3(S)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12 * expected[:, 2:].max())
+    simple = (expected[:, 1] - expected[:, 0]) > 1e-3 * expected[:, 2]
+    v = _null_vector3(S[simple], got[simple, 0])
+    reference = np.linalg.eigh(S[simple])[1][:, :, 0]
+    assert np.abs(np.sum(v * reference, axis=1)).min() > 1 - 1e-9
+    b = rng.normal(size=(2000, 3))
+    well = simple & (expected[:, 0] > 1e-3 * expected[:, 2])
+    np.testing.assert_allclose(_solve3(S[well], b[well]), np.linalg.solve(S[well], b[well][..., None])[..., 0],
+                               rtol=1e-7, atol=1e-9)
