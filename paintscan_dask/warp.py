@@ -108,40 +108,13 @@ def resample(values, matrix, shape, *, kernel=DEFAULT_KERNEL):
     Source positions are computed in float64; outside the input, the nearest edge value.
     """
     lead = values.shape[:-2]
-    r, c = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float64)
-    x = matrix[0, 0] * c + matrix[0, 1] * r + matrix[0, 2]
-    y = matrix[1, 0] * c + matrix[1, 1] * r + matrix[1, 2]
-    if kernel == "linear":
-        flat = np.nan_to_num(np.asarray(values, dtype=np.float32)).reshape(-1, *values.shape[-2:])
-        return _bilinear(flat, x, y).reshape(*lead, *shape)
     flat = np.asarray(values, dtype=np.float64).reshape(-1, *values.shape[-2:])
-    out = [ndimage.map_coordinates(np.nan_to_num(plane), [y, x], order=KERNELS[kernel], mode="nearest")
+    r, c = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float64)
+    coords = np.stack([matrix[1, 0] * c + matrix[1, 1] * r + matrix[1, 2],
+                       matrix[0, 0] * c + matrix[0, 1] * r + matrix[0, 2]])
+    out = [ndimage.map_coordinates(np.nan_to_num(plane), coords, order=KERNELS[kernel], mode="nearest")
            for plane in flat]
     return np.stack(out).astype(np.float32).reshape(*lead, *shape)
-
-
-def _bilinear(planes, x, y):
-    """Bilinear interpolation of planes (n, h, w) at positions x, y (float64), edge values outside.
-
-    The same result as ``map_coordinates(order=1, mode="nearest")`` plane by plane, but the
-    corner indices and weights are computed once for all planes: 4x faster for a scan's six
-    bands and two saturation planes.
-    """
-    h, w = planes.shape[-2:]
-    x = np.clip(x, 0, w - 1)
-    y = np.clip(y, 0, h - 1)
-    x0 = np.minimum(x.astype(np.intp), max(w - 2, 0))
-    y0 = np.minimum(y.astype(np.intp), max(h - 2, 0))
-    fx = (x - x0).astype(np.float32)
-    fy = (y - y0).astype(np.float32)
-    step_x, step_y = min(1, w - 1), w * min(1, h - 1)
-    corner = (y0 * w + x0).ravel()
-    flat = planes.reshape(len(planes), -1)
-    top, bottom = flat[:, corner], flat[:, corner + step_y]
-    top += fx.ravel() * (flat[:, corner + step_x] - top)
-    bottom += fx.ravel() * (flat[:, corner + step_y + step_x] - bottom)
-    top += fy.ravel() * (bottom - top)
-    return top.reshape(len(planes), *x.shape)
 
 
 def warp_block(raw, white, signal, affine, rows, cols, scan_shape, *, kernel=DEFAULT_KERNEL):

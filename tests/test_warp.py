@@ -8,7 +8,7 @@ import zarr
 
 from paintscan_dask.conventions import WAVELENGTHS, placement_affine
 from paintscan_dask.instrument import response_matrix, white_signal
-from paintscan_dask.warp import (aligned_cube, coverage, resample, saturated_cube, source_window, warp_block,
+from paintscan_dask.warp import (aligned_cube, coverage, saturated_cube, source_window, warp_block,
                                  white_normalise)
 
 RESPONSES = np.vstack([np.full(WAVELENGTHS.size, v) for v in (0.01, 0.02, 0.03, 0.015, 0.025, 0.035)])
@@ -59,22 +59,6 @@ def test_source_window_is_the_rotated_footprint():
     corners = np.array([[450, 450], [549, 450], [450, 549], [549, 549]], float) @ affine[:, :2].T + affine[:, 2]
     assert c0 <= corners[:, 0].min() and corners[:, 0].max() < c1
     assert r0 <= corners[:, 1].min() and corners[:, 1].max() < r1
-
-
-@pytest.mark.parametrize("shape", [(300, 280), (1, 5), (5, 1), (1, 1)])
-def test_linear_resample_is_scipy_order_1_with_edge_values(shape):
-    from scipy.ndimage import map_coordinates
-    rng = np.random.default_rng(7)
-    planes = rng.random((2, 4) + shape).astype(np.float32)
-    planes[0, 0, 0, 0] = np.nan  # read as 0, as before
-    matrix = placement_affine(33.0, (40.3, -60.7), (0.0, 0.0))  # maps part of the output off the input
-    got = resample(planes, matrix, (350, 330), kernel="linear")
-    r, c = np.mgrid[0:350, 0:330].astype(float)
-    coords = [matrix[1, 0] * c + matrix[1, 1] * r + matrix[1, 2], matrix[0, 0] * c + matrix[0, 1] * r + matrix[0, 2]]
-    expected = [map_coordinates(np.nan_to_num(p).astype(float), coords, order=1, mode="nearest")
-                for p in planes.reshape(-1, *shape)]
-    assert got.shape == (2, 4, 350, 330) and got.dtype == np.float32
-    np.testing.assert_allclose(got, np.reshape(expected, got.shape), rtol=1e-6, atol=1e-6)
 
 
 @pytest.fixture
