@@ -101,6 +101,7 @@ profile filters: Gaussian filters.
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import dask
@@ -216,17 +217,28 @@ def _adjoint_difference(gx, gy):
     return div
 
 
-def _inverse_laplacian(div):
-    """Solve ``D^T D z = div`` with the natural boundary by the DCT-II; the mean of z is 0."""
-    rows, cols = div.shape
-    spectrum = fft.dctn(div, type=2, norm="ortho", workers=1)
+def _inverse_laplacian(div, dtype=np.float64):
+    """Solve ``D^T D z = div`` with the natural boundary by the DCT-II; the mean of z is 0.
+
+    ``dtype`` float32 halves the cost of the transforms (the conjugate gradients' preconditioner,
+    which need not be exact); the result is float64 either way.
+    """
+    spectrum = fft.dctn(np.asarray(div, dtype=dtype), type=2, norm="ortho", workers=1)
+    spectrum *= _inverse_eigenvalues(div.shape, np.dtype(dtype))
+    return fft.idctn(spectrum, type=2, norm="ortho", workers=1).astype(np.float64, copy=False)
+
+
+@functools.lru_cache(maxsize=8)
+def _inverse_eigenvalues(shape, dtype):
+    """1 / the eigenvalues of ``D^T D`` on the DCT-II basis of ``shape``, 0 for the constant (read-only)."""
+    rows, cols = shape
     ky = 4.0 * np.sin(np.pi * np.arange(rows) / (2 * rows)) ** 2
     kx = 4.0 * np.sin(np.pi * np.arange(cols) / (2 * cols)) ** 2
     lam = ky[:, None] + kx[None, :]
-    lam[0, 0] = 1.0
-    spectrum /= lam
-    spectrum[0, 0] = 0.0
-    return fft.idctn(spectrum, type=2, norm="ortho", workers=1)
+    lam[0, 0] = np.inf
+    inverse = (1.0 / lam).astype(dtype)
+    inverse.setflags(write=False)
+    return inverse
 
 
 def residual_scale_um(p, q, *, pitch_mm: float) -> float:
@@ -258,7 +270,7 @@ def robust_poisson(p, q, *, pitch_mm: float, scale_um: float | None, iterations:
         return z
     c = 2.385 * float(scale_um)
     operator = (shape[0] * shape[1],) * 2
-    precondition = LinearOperator(operator, matvec=lambda r: _inverse_laplacian(r.reshape(shape)).ravel())
+    precondition = LinearOperator(operator, matvec=lambda r: _inverse_laplacian(r.reshape(shape), np.float32).ravel())
     for _ in range(int(iterations)):
         dx, dy = _differences(z)
         wx = np.maximum(1.0 / (1.0 + ((dx - gx) / c) ** 2), weight_floor)
