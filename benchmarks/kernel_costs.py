@@ -1,0 +1,138 @@
+"""What each stage's kernel costs per pixel, on one block of a finished archive (run by hand).
+
+    python benchmarks/kernel_costs.py ARCHIVE [--repeats 3] [--checkouts OLD NEW]
+
+Times each per-block kernel of the default workflow on the central 512 x 512 px block of the
+painting, on one core (BLAS limited to one thread), and prints seconds per block and core-us per
+pixel of painting:
+
+- warp: ``warp``'s block function, every direction (it reads its raw and white windows itself);
+- select: ``select_observations`` on the block plus its halo, with the archive's ``valid`` attrs;
+- normals: ``normals_from_observations``;
+- reflectance: ``reflectance_kernel`` with the archive's noise attrs;
+- height: ``robust_poisson`` of the 768 px window around the block (the stage's overlap).
+
+Inputs are read before the clock starts (except the warp's windows). Registration is one global
+fit, not a per-block kernel: its time is the ``register`` entry of the archive's stage timings.
+
+``--checkouts OLD NEW`` runs the measurement once per checkout (``PYTHONPATH`` set to each),
+alternating ``--repeats`` times, and prints the medians side by side with their ratio: the
+machine is shared, so only figures measured together compare.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+BLOCK = 512
+WINDOW = 768
+KERNELS = ("warp", "select", "normals", "reflectance", "height")
+
+
+def measure(archive: str) -> dict:
+    """Seconds of each kernel on the central block, once."""
+    import zarr
+
+    from paintscan_dask import height, normals, reflectance, select, warp
+    from paintscan_dask.observations import observations
+
+    group = zarr.open_group(archive, mode="r", use_consolidated=False)
+    obs = observations(archive)
+    rows, cols = obs.aligned.shape[-2:]
+    r0, c0 = (rows - BLOCK) // 2, (cols - BLOCK) // 2
+    block = (slice(r0, r0 + BLOCK), slice(c0, c0 + BLOCK))
+    halo = select.halo_px("lambertian", {})
+    haloed = (slice(r0 - halo, r0 + BLOCK + halo), slice(c0 - halo, c0 + BLOCK + halo))
+    aligned = np.asarray(obs.aligned[(Ellipsis,) + block])
+    valid = np.asarray(obs.valid[(Ellipsis,) + block])
+    normal = np.asarray(group["normal"][(slice(None),) + block])
+    a_halo = np.asarray(group["aligned"][(Ellipsis,) + haloed])
+    s_halo = np.asarray(group["saturated"][(Ellipsis,) + haloed])
+    valid_attrs = dict(group["valid"].attrs)
+    select_params = {k: valid_attrs[k] for k in ("threshold", "noise", "dark", "halo")}
+    refl_attrs = dict(group["reflectance"].attrs)
+    noise = np.asarray(refl_attrs["noise_variance"], float)
+    noise_dof = np.asarray([float(v) for v in refl_attrs["noise_dof"]])
+    prior = reflectance.as_prior(None)
+    weights = normals.luminance_weights(obs.H, n_lamps=obs.light.shape[1])
+    pitch = float(group.attrs["pixel_pitch_mm"])
+    w0, w1 = (rows - WINDOW) // 2, (cols - WINDOW) // 2
+    p, q = height.gradients_from_normals(np.asarray(group["normal"][:, w0:w0 + WINDOW, w1:w1 + WINDOW]))
+    scale = height.residual_scale_um(p, q, pitch_mm=pitch)
+
+    path, affines, signal, (n_dir, n_lamp, scan_rows, scan_cols) = warp._archive_inputs(archive)
+    warp_block = warp._block_function(path, affines, signal, (scan_rows, scan_cols), warp.DEFAULT_KERNEL,
+                                      warp.DEFAULT_DTYPE, "warped")
+    location = {None: {"array-location": [(0, n_dir), (0, n_lamp), (0, 4), (r0, r0 + BLOCK), (c0, c0 + BLOCK)]}}
+    kernels = {
+        "warp": lambda: warp_block(block_info=location),
+        "select": lambda: select.select_observations(a_halo, obs.light, s_halo, method="lambertian", **select_params),
+        "normals": lambda: normals.normals_from_observations(aligned, valid, obs.light, weights=weights),
+        "reflectance": lambda: reflectance.reflectance_kernel(
+            aligned, valid, normal, obs.light, obs.H, incidence_deg=obs.incidence_deg, prior=prior, noise=noise,
+            noise_dof=noise_dof, metric_noise=noise / aligned.shape[0]),
+        "height": lambda: height.robust_poisson(p, q, pitch_mm=pitch, scale_um=scale),
+    }
+    kernels["reflectance"]()  # builds the prior's local-Wiener index once (cached per process)
+    seconds = {}
+    for name in KERNELS:
+        start = time.perf_counter()
+        kernels[name]()
+        seconds[name] = time.perf_counter() - start
+    return seconds
+
+
+def one_core_env(pythonpath: str | None = None) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    if pythonpath:
+        env["PYTHONPATH"] = pythonpath
+    return env
+
+
+def run_once(archive: str, pythonpath: str | None) -> dict:
+    out = subprocess.run([sys.executable, __file__, archive, "--once"], env=one_core_env(pythonpath),
+                         capture_output=True, text=True, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def per_pixel_us(seconds: float) -> float:
+    return seconds / BLOCK**2 * 1e6
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("archive")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--checkouts", nargs=2, metavar=("OLD", "NEW"), help="two source trees to compare")
+    ap.add_argument("--once", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.once:
+        print(json.dumps(measure(args.archive)))
+        return
+    trees = args.checkouts or [None]
+    runs = {tree: [] for tree in trees}
+    for _ in range(args.repeats):
+        for tree in trees:
+            runs[tree].append(run_once(args.archive, tree))
+    medians = {tree: {k: statistics.median(r[k] for r in runs[tree]) for k in KERNELS} for tree in trees}
+    print(f"medians of {args.repeats}, one {BLOCK} px block, one core; core-us per pixel of painting")
+    header = "kernel".ljust(12) + "".join(f"{'s':>9}{'us/px':>9}" for _ in trees)
+    print(header + ("      new/old" if len(trees) == 2 else ""))
+    for name in (*KERNELS, "total"):
+        row = [sum(m.values()) if name == "total" else m[name] for m in medians.values()]
+        line = name.ljust(12) + "".join(f"{s:9.3f}{per_pixel_us(s):9.2f}" for s in row)
+        print(line + (f"{row[1] / row[0]:13.2f}" if len(row) == 2 else ""))
+    if args.checkouts:
+        print("checkouts: " + " | ".join(args.checkouts))
+
+
+if __name__ == "__main__":
+    main()
