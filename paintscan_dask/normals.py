@@ -160,10 +160,12 @@ def _cofactors(B):
 
 
 def _eigenvalues3(S):
-    """Ascending eigenvalues (..., 3) of symmetric 3x3 matrices, in closed form (Smith 1961).
+    """Ascending eigenvalues (..., 3) of symmetric 3x3 matrices, in closed form.
 
     Absolute error ~1e-16 of the largest eigenvalue: enough for the conditioning ratios here,
-    which are tested at >= 1e-3, and 5x faster than batched LAPACK on 3x3 matrices.
+    which are tested at >= 1e-3; about 2x faster than ``np.linalg.eigvalsh`` on 10^5 matrices.
+    Smith, O. K. (1961), "Eigenvalues of a symmetric 3 x 3 matrix", Commun. ACM 4(4), 168,
+    doi:10.1145/355578.366316.
     """
     q = np.trace(S, axis1=-2, axis2=-1) / 3
     off = S[..., 0, 1] ** 2 + S[..., 0, 2] ** 2 + S[..., 1, 2] ** 2
