@@ -31,7 +31,7 @@ ROW_NAMES = {
     "normal_mean_deg": "normal error mean (deg)",
     "normal_max_deg": "normal error max (deg)",
     "normal_min_deg": "normal error min (deg)",
-    "normal_present": "share of the painting with a normal",
+    "normal_present": "share of the painting with a normal (%)",
     "height_mean_um": "height error mean (um)",
     "height_max_um": "height error max (um)",
 }
@@ -71,6 +71,11 @@ def _fmt(value) -> str:
     return str(value)
 
 
+def _percent(share) -> str:
+    """A share as a percentage with the digits that tell 99.99 % from 100 % (4 significant would not)."""
+    return f"{100 * share:.3f}"
+
+
 def _sections(ds: xr.Dataset, truth: xr.Dataset | None) -> list[str]:
     from .height import plot_height
     from .normals import normal_map_rgb
@@ -84,7 +89,8 @@ def _sections(ds: xr.Dataset, truth: xr.Dataset | None) -> list[str]:
     out.append("<h2>Table 1</h2><p>Scores over the painting, away from its edge; the paper's figures are "
                "those of its scanner on the oil painting <i>River</i>.</p>"
                + _table(["quantity", "this archive", "paper (scanner)"],
-                        [[ROW_NAMES[k], v, PAPER_TABLE1.get(k, "")] for k, v in rows.items()]))
+                        [[ROW_NAMES[k], _percent(v) if k == "normal_present" else v, PAPER_TABLE1.get(k, "")]
+                         for k, v in rows.items()]))
     if "rgb" in ds:
         out.append("<h2>Colour (sRGB, D65)</h2>" + _image(_thinned(ds.rgb), "reflectance rendered under D65"))
     spectro = evaluate.spectro_errors(ds)
