@@ -88,6 +88,19 @@ points on a jittered 5 x 5 grid over 76 % of a 107 mm painting, d ~ 20 mm and
 lambda_c ~ 40 mm. Raise the factor for clustered points (the mean
 nearest-neighbour distance then understates the gaps).
 
+Relief gain
+-----------
+The resampled observations of a stroke wall average its normals over about a pixel, and the
+mean of n is flatter than the mean of the slope: walls come out ~15 % too shallow (median, at
+slopes above 45 degrees), and the relief between the laser points with them. The laser points
+measure that gain. With ``relief_gain=None`` (default, residual fusion) the misfits at the
+points are fitted by least squares as ``a + b x + c y + (g - 1) HP(z)(x_i)``, ``HP(z) = z - LP(z)``
+(the relief shorter than the cut-off, LP the Gaussian above, on the coarse grid), and the map
+becomes ``LP(z) + g HP(z)`` before the laser correction. The gain is applied only where the
+points determine it: at least ``RELIEF_GAIN_MIN_POINTS`` points and a standard error of at most
+``RELIEF_GAIN_MAX_SE``; else g = 1. On simulated paintings it came out 1.08-1.15 (standard errors
+0.02-0.05) and lowered the mean height error by 8-38 % (``docs/accuracy.md``).
+
 References
 ----------
 Simchony, T., Chellappa, R., Shao, M. (1990), "Direct analytical methods for
@@ -113,6 +126,11 @@ from .conventions import UM_PER_MM
 
 GAUSSIAN_SIGMA_PER_CUTOFF = float(np.sqrt(np.log(2.0) / 2.0) / np.pi)
 """sigma / lambda_c of the Gaussian low-pass with 50 % transmission at lambda_c (0.1874)."""
+
+RELIEF_GAIN_MIN_POINTS = 8
+"""Twice the four unknowns of the gain fit (offset, tilt in x and y, gain)."""
+RELIEF_GAIN_MAX_SE = 0.1
+"""A gain known to worse than 10 % is not applied (a flat painting: no relief to measure it on)."""
 
 LASER_FUSIONS = ("residual", "direct")
 INTEGRATORS = ("dct_poisson",)
@@ -327,7 +345,7 @@ def upsample(coarse, factor: int, shape) -> np.ndarray:
 
 
 def pinned_window(p, q, target_coarse, *, pitch_mm: float, coarse_factor: int, scale_um: float | None = None,
-                  iterations: int = 0, weight_floor: float = DEFAULT_WEIGHT_FLOOR) -> np.ndarray:
+                  iterations: int = 0, weight_floor: float = DEFAULT_WEIGHT_FLOOR, gain: float = 1.0) -> np.ndarray:
     """Tile kernel: integrate one window and take its low frequencies from the coarse target.
 
     Parameters
@@ -339,11 +357,13 @@ def pinned_window(p, q, target_coarse, *, pitch_mm: float, coarse_factor: int, s
     scale_um, iterations, weight_floor
         The window's own solve is ``robust_poisson`` with these (plain least squares
         without a scale or with 0 iterations); the coarse one stays least squares.
+    gain : float
+        Relief gain g of the fine part (module notes); the target then carries the rest.
 
     Returns
     -------
     ndarray (rows, cols) float64
-        ``z_w + upsample(target - z_cw)``: see the module notes.
+        ``g (z_w - upsample(z_cw)) + upsample(target)``: see the module notes.
     """
     f = int(coarse_factor)
     z = robust_poisson(p, q, pitch_mm=pitch_mm, scale_um=scale_um, iterations=iterations, weight_floor=weight_floor)
@@ -351,7 +371,7 @@ def pinned_window(p, q, target_coarse, *, pitch_mm: float, coarse_factor: int, s
     target_coarse = np.asarray(target_coarse, dtype=np.float64)
     if target_coarse.shape != z_cw.shape:
         raise ValueError(f"coarse target {target_coarse.shape} does not cover the window's cells {z_cw.shape}")
-    return z + upsample(target_coarse - z_cw, f, z.shape)
+    return gain * (z - upsample(z_cw, f, z.shape)) + upsample(target_coarse, f, z.shape)
 
 
 def laser_cutoff_mm(points_mm, *, cutoff_factor: float = 2.0) -> float:
@@ -432,22 +452,61 @@ def _laser_points(laser, shape, pitch_mm):
     return laser[inside], rc[inside]
 
 
+def fit_relief_gain(misfit, relief, xy_mm):
+    """Least-squares gain g and its standard error from misfits at the laser points (module notes).
+
+    ``misfit`` (n,) = laser height - integrated height, ``relief`` (n,) = HP(z) there, ``xy_mm`` (n, 2):
+    the model ``misfit = a + b x + c y + (g - 1) relief``. Returns ``(1.0, nan)`` with fewer than
+    ``RELIEF_GAIN_MIN_POINTS`` points.
+    """
+    misfit, relief, xy = (np.asarray(a, dtype=np.float64) for a in (misfit, relief, xy_mm))
+    if len(misfit) < RELIEF_GAIN_MIN_POINTS:
+        return 1.0, float("nan")
+    design = np.column_stack([np.ones(len(misfit)), xy - xy.mean(axis=0), relief])
+    coef, *_ = np.linalg.lstsq(design, misfit, rcond=None)
+    dof = len(misfit) - design.shape[1]
+    sigma2 = float(np.sum((misfit - design @ coef) ** 2)) / dof
+    covariance = sigma2 * np.linalg.pinv(design.T @ design)
+    return 1.0 + float(coef[-1]), float(np.sqrt(max(covariance[-1, -1], 0.0)))
+
+
 def coarse_target(z_coarse, laser, *, pitch_mm, coarse_factor, fine_shape, fusion, cutoff_mm,
-                  cutoff_factor, smoothing, fine_heights_at):
-    """The coarse target: ``z_c`` plus the laser correction (module notes); also the cut-off used."""
+                  cutoff_factor, smoothing, fine_heights_at, relief_gain=None):
+    """The coarse target (module notes) and ``{"cutoff_mm", "relief_gain"[, "relief_gain_se"]}``.
+
+    With a relief gain g the target is ``g z_c + (1 - g) LP(z_c)`` plus the laser correction, for
+    windows pinned with ``pinned_window(..., gain=g)``. ``relief_gain=None`` fits g from the points
+    (residual fusion; direct fusion keeps g = 1).
+    """
+    info = {"cutoff_mm": None, "relief_gain": 1.0 if relief_gain is None else float(relief_gain)}
     if laser is None or len(laser) == 0:
-        return z_coarse, None
+        return z_coarse, info
     pts, rc = _laser_points(laser, fine_shape, pitch_mm)
     if len(pts) == 0:
-        return z_coarse, None
+        return z_coarse, info
     if cutoff_mm is None:
         cutoff_mm = laser_cutoff_mm(pts[:, :2], cutoff_factor=cutoff_factor) if len(pts) >= 2 else np.inf
+    info["cutoff_mm"] = cutoff_mm
     f = coarse_factor
     coarse_pitch = pitch_mm * f
     if fusion == "residual":
-        misfit = pts[:, 2] - fine_heights_at(rc)
+        fine = fine_heights_at(rc)
+        misfit = pts[:, 2] - fine
         base = np.zeros_like(z_coarse)
+        if np.isfinite(cutoff_mm):
+            low = gaussian_lowpass(z_coarse, GAUSSIAN_SIGMA_PER_CUTOFF * cutoff_mm / coarse_pitch)
+            low_at = _bilinear(low, (rc - (f - 1) / 2.0) / f)
+            if relief_gain is None:
+                gain, se = fit_relief_gain(misfit, fine - low_at, pts[:, :2])
+                if np.isfinite(se):
+                    info["relief_gain_se"] = se
+                info["relief_gain"] = gain if gain > 0 and se <= RELIEF_GAIN_MAX_SE else 1.0
+            gain = info["relief_gain"]
+            misfit = misfit - (gain - 1.0) * (fine - low_at)
+            z_coarse = gain * z_coarse + (1.0 - gain) * low
     else:  # direct: spline of the heights, minus the coarse map (both low-passed)
+        if relief_gain not in (None, 1.0):
+            raise ValueError("relief_gain applies to laser_fusion='residual' only")
         misfit = pts[:, 2]
         base = z_coarse
     # coarse cell centres sit at fine (f - 1) / 2 + k f: shift the points into coarse-grid mm
@@ -463,7 +522,7 @@ def coarse_target(z_coarse, laser, *, pitch_mm, coarse_factor, fine_shape, fusio
         low = (gaussian_lowpass(base, sigma_px) if sigma_px else
                np.full(base.shape, base.mean()))
         correction = correction - low
-    return z_coarse + correction, cutoff_mm
+    return z_coarse + correction, info
 
 
 # ---- the whole painting --------------------------------------------------------------------
@@ -479,7 +538,7 @@ def default_coarse_factor(shape, *, coarse_max_px: int = DEFAULT_COARSE_MAX_PX) 
 def height_global(p, q, *, pitch_mm: float, laser=None, coarse_factor: int | None = None,
                   laser_fusion: str = "residual", cutoff_mm: float | None = None, cutoff_factor: float = 2.0,
                   smoothing: float = 0.0, robust_iterations: int = DEFAULT_ROBUST_ITERATIONS, scale_um: float | None = None,
-                  weight_floor: float = DEFAULT_WEIGHT_FLOOR):
+                  weight_floor: float = DEFAULT_WEIGHT_FLOOR, relief_gain: float | None = None):
     """The reference: the whole painting solved in memory in one piece, fused like ``height_dask``.
 
     Parameters as in ``height_dask`` (p, q as NumPy arrays). The laser
@@ -489,7 +548,7 @@ def height_global(p, q, *, pitch_mm: float, laser=None, coarse_factor: int | Non
     -------
     height : ndarray (rows, cols) float64, um
     info : dict
-        ``coarse_factor``, ``cutoff_mm``, ``robust_scale_um``.
+        ``coarse_factor``, ``cutoff_mm``, ``relief_gain``, ``relief_gain_se``, ``robust_scale_um``.
     """
     _check_choice("laser_fusion", laser_fusion, LASER_FUSIONS)
     p = np.asarray(p, dtype=np.float64)
@@ -500,12 +559,13 @@ def height_global(p, q, *, pitch_mm: float, laser=None, coarse_factor: int | Non
     z = robust_poisson(p, q, pitch_mm=pitch_mm, scale_um=scale_um, iterations=robust_iterations,
                        weight_floor=weight_floor)
     z_c = dct_poisson(block_mean(p, f), block_mean(q, f), pitch_mm=pitch_mm * f)
-    target, cut = coarse_target(z_c, laser, pitch_mm=pitch_mm, coarse_factor=f, fine_shape=p.shape,
-                                fusion=laser_fusion, cutoff_mm=cutoff_mm, cutoff_factor=cutoff_factor,
-                                smoothing=smoothing, fine_heights_at=lambda rc: _bilinear(z, rc))
+    target, fusion = coarse_target(z_c, laser, pitch_mm=pitch_mm, coarse_factor=f, fine_shape=p.shape,
+                                   fusion=laser_fusion, cutoff_mm=cutoff_mm, cutoff_factor=cutoff_factor,
+                                   smoothing=smoothing, fine_heights_at=lambda rc: _bilinear(z, rc),
+                                   relief_gain=relief_gain)
     if target is not z_c:
-        z = z + upsample(target - z_c, f, z.shape)
-    return z, {"coarse_factor": f, "cutoff_mm": cut, "robust_scale_um": scale_um}
+        z = fusion["relief_gain"] * (z - upsample(z_c, f, z.shape)) + upsample(target, f, z.shape)
+    return z, {"coarse_factor": f, **fusion, "robust_scale_um": scale_um}
 
 
 def sample_residual_scale(p, q, *, pitch_mm: float, size: int = DEFAULT_SCALE_SAMPLE_PX) -> float:
@@ -530,11 +590,11 @@ def _ramp(n, b, has_lo, has_hi):
     return w
 
 
-def _stage_pinned(p, q, target, *, pitch_mm, coarse_factor, halo, blend, core_chunks, robust, block_info=None):
+def _stage_pinned(p, q, target, *, pitch_mm, coarse_factor, halo, blend, core_chunks, window, block_info=None):
     """map_overlap stage 1: pinned solution of the window, kept on the chunk + ``blend`` px."""
     info = block_info[0]
     loc, nblocks = info["chunk-location"], info["num-chunks"]
-    z = pinned_window(p, q, target, pitch_mm=pitch_mm, coarse_factor=coarse_factor, **robust)
+    z = pinned_window(p, q, target, pitch_mm=pitch_mm, coarse_factor=coarse_factor, **window)
     lo = [loc[a] > 0 for a in range(2)]
     hi = [loc[a] < nblocks[a] - 1 for a in range(2)]
     core = [core_chunks[a][loc[a]] for a in range(2)]
@@ -588,7 +648,7 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
                 laser_fusion: str = "residual", cutoff_mm: float | None = None, cutoff_factor: float = 2.0,
                 smoothing: float = 0.0, max_slope_deg: float = DEFAULT_MAX_SLOPE_DEG,
                 robust_iterations: int = DEFAULT_ROBUST_ITERATIONS, weight_floor: float = DEFAULT_WEIGHT_FLOOR,
-                scale_um: float | None = None, return_info: bool = False):
+                scale_um: float | None = None, relief_gain: float | None = None, return_info: bool = False):
     """Dask layer: seamless tiled height (um) of a whole painting, fused with laser heights.
 
     Parameters
@@ -624,8 +684,12 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
     scale_um : float, optional
         Residual scale of the robust weights; default ``residual_scale_um`` of the
         central ``DEFAULT_SCALE_SAMPLE_PX`` square, one scale for every tile.
+    relief_gain : float, optional
+        Gain of the relief shorter than the cut-off (module notes); default: fitted to the
+        laser points (residual fusion), 1 where they do not determine it.
     return_info : bool
-        Also return a dict (coarse factor, cut-off, overlap, blend, robust scale).
+        Also return a dict (coarse factor, cut-off, relief gain and its standard error,
+        overlap, blend, robust scale).
 
     Returns
     -------
@@ -686,24 +750,25 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
             points.append(dask.delayed(height_at)(p[r0:r1, c0:c1], q[r0:r1, c0:c1], tw, r - r0, c - c0))
         return np.array(dask.compute(*points), dtype=np.float64)
 
-    target, cut = coarse_target(z_c, laser, pitch_mm=pitch_mm, coarse_factor=f, fine_shape=p.shape,
-                                fusion=laser_fusion, cutoff_mm=cutoff_mm, cutoff_factor=cutoff_factor,
-                                smoothing=smoothing, fine_heights_at=heights_at)
+    target, fusion = coarse_target(z_c, laser, pitch_mm=pitch_mm, coarse_factor=f, fine_shape=p.shape,
+                                   fusion=laser_fusion, cutoff_mm=cutoff_mm, cutoff_factor=cutoff_factor,
+                                   smoothing=smoothing, fine_heights_at=heights_at, relief_gain=relief_gain)
     target_da = da.from_array(target, chunks=coarse_chunks, name="paintscan-coarse-height-" + tokenize(target))
+    pinning = {**robust, "gain": fusion["relief_gain"]}
 
     ext_chunks = tuple(tuple(s + blend * (i > 0) + blend * (i < len(sizes) - 1) for i, s in enumerate(sizes))
                        for sizes in p.chunks)
-    token = tokenize(p, q, target, pitch_mm, f, depth, robust)
+    token = tokenize(p, q, target, pitch_mm, f, depth, pinning)
     pinned = da.map_overlap(
         _stage_pinned, p, q, target_da, depth=[{0: depth, 1: depth}] * 2 + [{0: depth // f, 1: depth // f}],
         boundary="none", trim=False, chunks=ext_chunks, dtype=np.float64, align_arrays=False,
-        pitch_mm=pitch_mm, coarse_factor=f, halo=depth, blend=blend, core_chunks=p.chunks, robust=robust,
+        pitch_mm=pitch_mm, coarse_factor=f, halo=depth, blend=blend, core_chunks=p.chunks, window=pinning,
         name="paintscan-height-tiles-" + token)
     height = da.map_overlap(
         _stage_blend, pinned, depth={0: blend, 1: blend}, boundary="none", trim=False, chunks=p.chunks,
         dtype=np.float32, blend=blend, core_chunks=p.chunks, name="paintscan-height-" + token)
     if return_info:
-        return height, {"coarse_factor": f, "cutoff_mm": cut, "overlap": depth, "blend_px": 2 * blend,
+        return height, {"coarse_factor": f, **fusion, "overlap": depth, "blend_px": 2 * blend,
                         "robust_iterations": int(robust_iterations), "robust_scale_um": scale_um,
                         "weight_floor": float(weight_floor)}
     return height
@@ -785,7 +850,7 @@ def synthetic_relief(shape, *, pitch_mm: float, seed: int = 0, n_strokes: int = 
 def height_stage(scanset, archive, *, progress=None, overlap: int = DEFAULT_OVERLAP,
                  laser_fusion: str = "residual", cutoff_factor: float = 2.0, smoothing: float = 0.0,
                  max_slope_deg: float = DEFAULT_MAX_SLOPE_DEG, robust_iterations: int = DEFAULT_ROBUST_ITERATIONS,
-                 weight_floor: float = DEFAULT_WEIGHT_FLOOR) -> None:
+                 weight_floor: float = DEFAULT_WEIGHT_FLOOR, relief_gain: float | None = None) -> None:
     """Stage ``height``: ``height`` (y, x) um, integrated from ``normal`` and fused with the laser points."""
     import xarray as xr
     import zarr
@@ -802,7 +867,7 @@ def height_stage(scanset, archive, *, progress=None, overlap: int = DEFAULT_OVER
     height, info = height_dask(normal, pitch_mm=float(group.attrs["pixel_pitch_mm"]), laser=laser,
                                overlap=overlap, laser_fusion=laser_fusion, cutoff_factor=cutoff_factor,
                                smoothing=smoothing, max_slope_deg=max_slope_deg, robust_iterations=robust_iterations,
-                               weight_floor=weight_floor, return_info=True)
+                               weight_floor=weight_floor, relief_gain=relief_gain, return_info=True)
     attrs = {"units": "um", "long_name": "surface height toward the sensor",
              **{k: v for k, v in info.items() if isinstance(v, (int, float, str))}}
     template = xr.Dataset({"height": (("y", "x"), height, attrs)})

@@ -10,9 +10,9 @@ from scipy import ndimage
 
 from paintscan_dask.conventions import UM_PER_MM, normals_from_gradients, normals_from_height
 from paintscan_dask.evaluate import height_error_um
-from paintscan_dask.height import (block_mean, dct_poisson, gradients_from_normals, height_dask,
-                                   height_global, laser_cutoff_mm, plot_height, residual_scale_um, robust_poisson,
-                                   synthetic_relief)
+from paintscan_dask.height import (block_mean, dct_poisson, fit_relief_gain, gradients_from_normals,
+                                   height_dask, height_global, laser_cutoff_mm, plot_height, residual_scale_um,
+                                   robust_poisson, synthetic_relief)
 
 PITCH = 0.05  # mm
 
@@ -161,6 +161,53 @@ def test_laser_points_pin_the_absolute_height_and_the_low_frequencies():
     assert means["direct"] > 3 * means["residual"]
     tilt = height_error_um(plain, z, inner, remove_mean=True)
     assert tilt["mean"] > 10  # the uncorrected tilt
+
+
+def test_relief_gain_is_fitted_with_a_tilt_and_needs_enough_points():
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(0, 50, (21, 2))
+    relief = rng.normal(0, 80, 21)
+    misfit = 3.0 + 0.4 * xy[:, 0] - 0.2 * xy[:, 1] + 0.12 * relief + rng.normal(0, 1.0, 21)
+    gain, se = fit_relief_gain(misfit, relief, xy)
+    assert 0 < se < 0.01 and abs(gain - 1.12) < 3 * se
+    assert fit_relief_gain(misfit[:7], relief[:7], xy[:7]) == (1.0, pytest.approx(np.nan, nan_ok=True))
+
+
+def test_laser_points_restore_a_relief_that_the_slopes_flatten():
+    n = 512
+    canvas = synthetic_relief((n, n), pitch_mm=PITCH, seed=4, n_strokes=0) + 1000.0  # sag and tilt
+    strokes = synthetic_relief((n, n), pitch_mm=PITCH, seed=4) + 1000.0 - canvas
+    z = canvas + strokes
+    g = np.linspace(2, 23, 5)
+    laser = np.array([[gx, gy, 0.0] for gx in g for gy in g])
+    laser[:, 2] = ndimage.map_coordinates(z, [laser[:, 1] / PITCH, laser[:, 0] / PITCH], order=1)
+    flattened = canvas + strokes / 1.15  # what blurred walls do to the strokes
+    y, x = np.mgrid[0:n, 0:n] * PITCH
+    inner = (x > 2) & (x < 23) & (y > 2) & (y < 23)
+    errors, gains = {}, {}
+    for case, slopes, relief_gain in [("flattened", flattened, None), ("flattened", flattened, 1.0),
+                                      ("exact", z, None), ("exact", z, 1.0)]:
+        q, p = np.gradient(slopes, PITCH * UM_PER_MM)
+        fused, info = height_dask(gradients=(da.from_array(p, chunks=256), da.from_array(q, chunks=256)),
+                                  pitch_mm=PITCH, overlap=64, coarse_factor=4, laser=laser, relief_gain=relief_gain,
+                                  return_info=True)
+        fused = fused.compute()
+        errors[case, relief_gain] = height_error_um(fused, z, inner)["mean"]
+        gains[case, relief_gain] = info["relief_gain"]
+        if (case, relief_gain) == ("flattened", None):  # the tiles agree with one global solve, gain included
+            reference, global_info = height_global(p, q, pitch_mm=PITCH, laser=laser, coarse_factor=4)
+            assert abs(global_info["relief_gain"] - info["relief_gain"]) < 1e-3
+            assert np.sqrt(np.mean((fused - reference) ** 2)) < 0.5
+    assert gains["flattened", 1.0] == 1.0 and gains["flattened", None] > 1.1, gains
+    assert errors["flattened", None] < 0.5 * errors["flattened", 1.0], errors
+    # the exact slopes' own integration flattens narrow strokes a little (measured gain ~1.07); the gain
+    # found there must cost little
+    assert abs(gains["exact", None] - 1.0) < 0.1 and errors["exact", None] < 1.1 * errors["exact", 1.0], \
+        (gains, errors)
+    q, p = np.gradient(canvas, PITCH * UM_PER_MM)  # no strokes: no gain
+    laser[:, 2] = ndimage.map_coordinates(canvas, [laser[:, 1] / PITCH, laser[:, 0] / PITCH], order=1)
+    _, info = height_global(p, q, pitch_mm=PITCH, laser=laser, coarse_factor=4)
+    assert info["relief_gain"] == pytest.approx(1.0, abs=0.01)
 
 
 def test_height_from_normals_and_parameter_checks():
