@@ -3,7 +3,7 @@
 Kernels (NumPy, one tile) and a dask layer:
 
 - ``gradients_from_normals``: ``p = dz/dx = -nx/nz``, ``q = dz/dy = -ny/nz``
-  (REFERENCE section 3); holes (NaN normals) are filled with a zero slope.
+  (REFERENCE section 3); NaN marks a hole (no normal, or one too steep to trust).
 - ``dct_poisson``: least-squares integration with Neumann boundaries.
 - ``robust_poisson``: the same, with links that disagree with the rest down-weighted.
 - ``laser_cutoff_mm``, ``laser_correction``: the low frequencies of the laser heights.
@@ -36,6 +36,19 @@ time). ``robust_iterations=0`` is plain least squares. Weights are floored at
 higher floor lets a wrong normal pull its neighbours (seed 8621 with the linear warp, largest
 height error same side / opposite: 162 / 126 um at 1e-3, 151 / 119 at 1e-4, 142 / 117 at
 1e-5, means unchanged; about twice the time of 1e-3).
+
+Holes
+-----
+A pixel without a normal, or with one steeper than ``max_slope_deg`` (80 degrees), is a hole:
+its slope is unknown, not zero. Least squares (and the coarse solve) still integrate it as
+flat, but the robust round gives every link that touches a hole the floor weight, so the
+hole's height comes from the paths around it. Without that, a hole on a wall is a flat step
+at full weight, and a neighbour clipped at the old 85 degree limit (a slope of 11) pulled it
+by up to 150 um. Why 80 degrees: the slope error of a normal off by a given angle grows as
+``1 / cos^2`` of its slant (33x the flat one's at 80 degrees); and on 14 simulated paintings,
+normals estimated steeper than 80 degrees (0.002-0.02 % of the painting) sat on facets
+whose true slant had a median of 45-51 degrees: mostly wrong ones (``docs/accuracy.md``,
+"Session 6").
 
 Tiling: why the tiles agree
 ---------------------------
@@ -136,7 +149,7 @@ LASER_FUSIONS = ("residual", "direct")
 INTEGRATORS = ("dct_poisson",)
 DEFAULT_OVERLAP = 128
 DEFAULT_COARSE_MAX_PX = 2048
-DEFAULT_MAX_SLOPE_DEG = 85.0
+DEFAULT_MAX_SLOPE_DEG = 80.0
 DEFAULT_ROBUST_ITERATIONS = 1
 DEFAULT_WEIGHT_FLOOR = 1e-5
 DEFAULT_SCALE_SAMPLE_PX = 1024
@@ -157,14 +170,15 @@ def gradients_from_normals(normal, *, max_slope_deg: float = DEFAULT_MAX_SLOPE_D
     normal : (3, ...) array_like
         Unit normals (x, y, z), section 3 axes; NaN (or nz <= 0) marks a hole.
     max_slope_deg : float
-        Steeper facets are clipped to this slope angle (a near-horizontal
-        normal would give an unbounded slope).
+        Steeper facets are holes too. A slope's error grows as ``1 / cos^2`` of the slant
+        (33x the flat one's at 80 degrees), and the few normals estimated that steep are
+        mostly wrong ones (module notes, "Holes").
 
     Returns
     -------
     p, q : ndarray (...) float64
-        Holes filled with 0 (a flat patch; the surrounding slopes still fix
-        the height of the hole's rim, and the integrator bridges it smoothly).
+        NaN at the holes. The integrators give a hole a zero slope, and the robust round
+        gives its links the floor weight (``robust_poisson``).
 
     Examples
     --------
@@ -177,12 +191,15 @@ def gradients_from_normals(normal, *, max_slope_deg: float = DEFAULT_MAX_SLOPE_D
     if n.shape[0] != 3:
         raise ValueError(f"normal must be (3, ...), got {n.shape}")
     nx, ny, nz = n
-    good = np.isfinite(nx) & np.isfinite(ny) & np.isfinite(nz) & (nz > 0)
+    with np.errstate(invalid="ignore"):
+        good = np.isfinite(nx) & np.isfinite(ny) & (nz >= np.cos(np.deg2rad(max_slope_deg))) & (nz > 0)
     nz_safe = np.where(good, nz, 1.0)
-    limit = np.tan(np.deg2rad(max_slope_deg))
-    p = np.where(good, np.clip(-nx / nz_safe, -limit, limit), 0.0)
-    q = np.where(good, np.clip(-ny / nz_safe, -limit, limit), 0.0)
-    return p, q
+    return np.where(good, -nx / nz_safe, np.nan), np.where(good, -ny / nz_safe, np.nan)
+
+
+def _hole_free(a):
+    """Slopes with the holes (NaN) at zero: what least squares integrates."""
+    return np.nan_to_num(np.asarray(a, dtype=np.float64), nan=0.0)
 
 
 def dct_poisson(p, q, *, pitch_mm: float) -> np.ndarray:
@@ -212,8 +229,7 @@ def dct_poisson(p, q, *, pitch_mm: float) -> np.ndarray:
 
 def _links(p, q, pitch_mm):
     """The slopes averaged onto the links between pixels, in um: ``z[:, c+1] - z[:, c]``, ``z[r+1] - z[r]``."""
-    p = np.asarray(p, dtype=np.float64)
-    q = np.asarray(q, dtype=np.float64)
+    p, q = _hole_free(p), _hole_free(q)
     if p.ndim != 2 or p.shape != q.shape:
         raise ValueError(f"p and q must be one 2-D shape, got {p.shape} and {q.shape}")
     h = float(pitch_mm) * UM_PER_MM
@@ -277,10 +293,13 @@ def robust_poisson(p, q, *, pitch_mm: float, scale_um: float | None, iterations:
     and solves the weighted least squares by conjugate gradients preconditioned with the DCT
     solver, warm-started from the last round. A wrong slope that the others contradict (curl) is
     then bridged by its neighbours instead of being spread into a bump; a consistent wall keeps
-    its weight. See Durou, Aujol, Courteille (2009) and Queau et al. (2018).
+    its weight. A link to a hole (NaN in p or q) has no measured slope: it gets the floor weight.
+    See Durou, Aujol, Courteille (2009) and Queau et al. (2018).
     """
     from scipy.sparse.linalg import LinearOperator, cg
 
+    hole = ~(np.isfinite(p) & np.isfinite(q))
+    hole_x, hole_y = hole[:, 1:] | hole[:, :-1], hole[1:, :] | hole[:-1, :]
     gx, gy = _links(p, q, pitch_mm)
     z = _inverse_laplacian(_adjoint_difference(gx, gy))
     shape = z.shape
@@ -291,8 +310,8 @@ def robust_poisson(p, q, *, pitch_mm: float, scale_um: float | None, iterations:
     precondition = LinearOperator(operator, matvec=lambda r: _inverse_laplacian(r.reshape(shape), np.float32).ravel())
     for _ in range(int(iterations)):
         dx, dy = _differences(z)
-        wx = np.maximum(1.0 / (1.0 + ((dx - gx) / c) ** 2), weight_floor)
-        wy = np.maximum(1.0 / (1.0 + ((dy - gy) / c) ** 2), weight_floor)
+        wx = np.maximum(np.where(hole_x, 0.0, 1.0 / (1.0 + ((dx - gx) / c) ** 2)), weight_floor)
+        wy = np.maximum(np.where(hole_y, 0.0, 1.0 / (1.0 + ((dy - gy) / c) ** 2)), weight_floor)
 
         def normal_matrix(v, wx=wx, wy=wy):
             vx, vy = _differences(v.reshape(shape))
@@ -367,7 +386,7 @@ def pinned_window(p, q, target_coarse, *, pitch_mm: float, coarse_factor: int, s
     """
     f = int(coarse_factor)
     z = robust_poisson(p, q, pitch_mm=pitch_mm, scale_um=scale_um, iterations=iterations, weight_floor=weight_floor)
-    z_cw = dct_poisson(block_mean(p, f), block_mean(q, f), pitch_mm=pitch_mm * f)
+    z_cw = dct_poisson(block_mean(_hole_free(p), f), block_mean(_hole_free(q), f), pitch_mm=pitch_mm * f)
     target_coarse = np.asarray(target_coarse, dtype=np.float64)
     if target_coarse.shape != z_cw.shape:
         raise ValueError(f"coarse target {target_coarse.shape} does not cover the window's cells {z_cw.shape}")
@@ -558,7 +577,7 @@ def height_global(p, q, *, pitch_mm: float, laser=None, coarse_factor: int | Non
         scale_um = sample_residual_scale(p, q, pitch_mm=pitch_mm)
     z = robust_poisson(p, q, pitch_mm=pitch_mm, scale_um=scale_um, iterations=robust_iterations,
                        weight_floor=weight_floor)
-    z_c = dct_poisson(block_mean(p, f), block_mean(q, f), pitch_mm=pitch_mm * f)
+    z_c = dct_poisson(block_mean(_hole_free(p), f), block_mean(_hole_free(q), f), pitch_mm=pitch_mm * f)
     target, fusion = coarse_target(z_c, laser, pitch_mm=pitch_mm, coarse_factor=f, fine_shape=p.shape,
                                    fusion=laser_fusion, cutoff_mm=cutoff_mm, cutoff_factor=cutoff_factor,
                                    smoothing=smoothing, fine_heights_at=lambda rc: _bilinear(z, rc),
@@ -654,7 +673,7 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
     Parameters
     ----------
     normal : dask.array.Array (3, y, x), optional
-        Unit normals (``normals.normals_dask``); NaN holes get zero slope.
+        Unit normals (``normals.normals_dask``); holes as in ``gradients_from_normals``.
     pitch_mm : float
         Pixel pitch.
     gradients : (p, q) pair of dask arrays (y, x), optional
@@ -727,7 +746,7 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
     # the coarse global solve (computed now: a few megapixels at most)
     coarse_chunks = tuple(tuple(-(-s // f) for s in sizes) for sizes in p.chunks)
     def bmean(a):
-        return block_mean(a, f)
+        return block_mean(_hole_free(a), f)
     pc, qc = da.compute(p.map_blocks(bmean, chunks=coarse_chunks, dtype=np.float64),
                         q.map_blocks(bmean, chunks=coarse_chunks, dtype=np.float64))
     z_c = dct_poisson(pc, qc, pitch_mm=pitch_mm * f)

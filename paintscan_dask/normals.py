@@ -57,7 +57,9 @@ ones (``lambda_min / lambda_max`` of ``G = sum_k A_k`` at least ``min_rcond``)
 and the per-lamp albedos leave ``n`` determined (the second eigenvalue of
 ``M``, over ``lambda_max(G)``, at least ``min_rcond``: two lights of one lamp
 and one of the other, say, are not enough). Normals facing away from the
-sensor (nz <= 0) are NaN too.
+sensor (nz <= 0) are NaN too, and so are normals that contradict their own data: a valid
+observation that is not black says its light reaches the facet, so ``l . n > 0`` for it
+(a normal estimated steeper than the truth, from the few lights left on a wall, breaks this).
 
 References
 ----------
@@ -210,7 +212,7 @@ def _ps_batch(I, w, light, albedo_model, min_rcond, refine):
         norm = np.linalg.norm(m, axis=1)
         n = m / np.maximum(norm, 1e-300)[:, None]
         a = np.broadcast_to(norm, (A.shape[0], norm.size)).copy()
-        ok &= norm > 0
+        ok &= (norm > 0) & _lights_reach(n, light, wI)
         return n, a, ok
 
     M = (A - np.where(lit[..., None, None], y[..., :, None] * y[..., None, :]
@@ -230,8 +232,14 @@ def _ps_batch(I, w, light, albedo_model, min_rcond, refine):
         m = _solve3(np.einsum("kp,kpab->pab", a * a, A), np.einsum("kp,kpa->pa", a, y))
         n = m / np.maximum(np.linalg.norm(m, axis=1), 1e-300)[:, None]
     a = albedos(n)
-    ok &= a.max(axis=0) > 0
+    ok &= (a.max(axis=0) > 0) & _lights_reach(n, light, wI)
     return n, a, ok
+
+
+def _lights_reach(n, light, wI):
+    """(P,) True where every valid, non-black observation's light faces the normal: ``l . n > 0``."""
+    shading = np.einsum("dlc,pc->dlp", light, n)
+    return ~((wI > 0) & (shading <= 0)).any(axis=(0, 1))
 
 
 def photometric_stereo(luminance, valid, light, *, albedo_model: str = "per_lamp",

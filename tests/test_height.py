@@ -68,13 +68,32 @@ def test_discretely_integrable_slopes_are_exact():
     assert np.abs(grad).max() < 1e-8 * np.abs(z).max()
 
 
-def test_holes_get_a_zero_slope():
+def test_holes_are_nan_slopes_and_integrate():
     n = normals_from_gradients(np.full((6, 6), 0.1), np.zeros((6, 6)))
     n[:, 2:4, 2:4] = np.nan
     n[2, 0, 0] = -0.1  # facing away: a hole too
+    n[:, 5, 0] = [-np.sin(np.deg2rad(81)), 0, np.cos(np.deg2rad(81))]  # steeper than the 80 deg limit
+    n[:, 5, 1] = [-np.sin(np.deg2rad(79)), 0, np.cos(np.deg2rad(79))]
     p, q = gradients_from_normals(n)
-    assert p[2, 2] == 0 and p[0, 0] == 0 and p[5, 5] == pytest.approx(0.1)
+    assert np.isnan(p[2, 2]) and np.isnan(q[0, 0]) and np.isnan(p[5, 0])
+    assert p[5, 1] == pytest.approx(np.tan(np.deg2rad(79))) and p[5, 5] == pytest.approx(0.1)
     assert np.isfinite(dct_poisson(p, q, pitch_mm=PITCH)).all()
+
+
+def test_robust_round_bridges_a_hole_instead_of_flattening_it():
+    rows, cols = np.mgrid[:32, :32]
+    h = PITCH * UM_PER_MM
+    truth = h * (0.3 * cols + 0.1 * rows)
+    p, q = np.full(truth.shape, 0.3), np.full(truth.shape, 0.1)
+    p[12:18, 12:18] = q[12:18, 12:18] = np.nan
+    rise = 6 * 0.3 * h  # across the hole
+
+    def error(z):
+        return np.abs((z - z.mean()) - (truth - truth.mean())).max()
+
+    bridged = error(robust_poisson(p, q, pitch_mm=PITCH, scale_um=1.0, iterations=1))
+    flat = error(robust_poisson(np.nan_to_num(p), np.nan_to_num(q), pitch_mm=PITCH, scale_um=1.0, iterations=1))
+    assert bridged < 0.1 * rise and bridged < 0.5 * flat
 
 
 def noisy_relief(n=1024, seed=0):

@@ -91,6 +91,23 @@ def test_two_lights_of_one_lamp_and_one_of_the_other_do_not_fix_n():
     np.testing.assert_allclose(got[:, 0], n, atol=1e-6)
 
 
+@pytest.mark.parametrize("albedo_model", ["per_lamp", "shared"])
+def test_a_normal_turned_away_from_a_lit_observation_is_rejected(albedo_model):
+    light = light_vector(np.arange(8) * 45.0, 45)[:, None, :]
+    n = np.array([np.sin(np.deg2rad(70)), 0.0, np.cos(np.deg2rad(70))])  # a steep wall facing +x
+    I = 0.5 * np.maximum(light @ n, 0.0)[..., None]
+    valid = I > 0  # the attached shadows dropped by selection
+    got, _ = photometric_stereo(I, valid, light, albedo_model=albedo_model)
+    np.testing.assert_allclose(got[:, 0], n, atol=1e-6)
+    valid[4] = True  # the light facing the wall's back kept, reading black: consistent
+    got, _ = photometric_stereo(I, valid, light, albedo_model=albedo_model)
+    assert np.isfinite(got).all()
+    I[4] = 0.02  # ... reading stray light: the fitted normal turns away from a light it says it sees
+    assert (light[4, 0] @ n) < 0
+    got, _ = photometric_stereo(I, valid, light, albedo_model=albedo_model)
+    assert np.isnan(got).all()
+
+
 def test_opposite_lamps_with_different_albedos_recover_the_normal():
     normal = sphere()
     light = eq10_lights((0, 180))
