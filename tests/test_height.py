@@ -72,11 +72,11 @@ def test_holes_are_nan_slopes_and_integrate():
     n = normals_from_gradients(np.full((6, 6), 0.1), np.zeros((6, 6)))
     n[:, 2:4, 2:4] = np.nan
     n[2, 0, 0] = -0.1  # facing away: a hole too
-    n[:, 5, 0] = [-np.sin(np.deg2rad(81)), 0, np.cos(np.deg2rad(81))]  # steeper than the 80 deg limit
-    n[:, 5, 1] = [-np.sin(np.deg2rad(79)), 0, np.cos(np.deg2rad(79))]
+    n[:, 5, 0] = [-np.sin(np.deg2rad(86)), 0, np.cos(np.deg2rad(86))]  # steeper than the 85 deg limit
+    n[:, 5, 1] = [-np.sin(np.deg2rad(84)), 0, np.cos(np.deg2rad(84))]
     p, q = gradients_from_normals(n)
     assert np.isnan(p[2, 2]) and np.isnan(q[0, 0]) and np.isnan(p[5, 0])
-    assert p[5, 1] == pytest.approx(np.tan(np.deg2rad(79))) and p[5, 5] == pytest.approx(0.1)
+    assert p[5, 1] == pytest.approx(np.tan(np.deg2rad(84))) and p[5, 5] == pytest.approx(0.1)
     assert np.isfinite(dct_poisson(p, q, pitch_mm=PITCH)).all()
 
 
@@ -104,13 +104,16 @@ def noisy_relief(n=1024, seed=0):
     return z, p + 0.2 * err, q
 
 
-@pytest.mark.parametrize("robust_iterations, chunk, overlap, band_limit", [(0, 256, 64, 1.0), (1, 512, 128, 2.0)],
-                         ids=["least-squares", "robust"])
-def test_tiled_equals_global_within_half_a_micrometre(robust_iterations, chunk, overlap, band_limit):
+@pytest.mark.parametrize("robust_iterations, chunk, overlap, band_limit, holes",
+                         [(0, 256, 64, 1.0, 0.0), (1, 512, 128, 2.0, 0.0), (1, 512, 128, 2.0, 0.005)],
+                         ids=["least-squares", "robust", "robust-with-holes"])
+def test_tiled_equals_global_within_half_a_micrometre(robust_iterations, chunk, overlap, band_limit, holes):
     # the robust tiles weight their links by their own window's residuals, which near a window's
     # border differ from the global ones: measured with the pipeline's chunks and overlap
     z, p, q = noisy_relief(1024)
     assert np.ptp(z) > 300
+    hole = np.random.default_rng(1).random(z.shape) < holes
+    p[hole] = q[hole] = np.nan
     with dask.config.set(scheduler="threads"):
         tiled = height_dask(gradients=(da.from_array(p, chunks=chunk), da.from_array(q, chunks=chunk)), pitch_mm=PITCH,
                             overlap=overlap, coarse_factor=8, robust_iterations=robust_iterations).compute()
