@@ -45,11 +45,10 @@ flat, but the robust round gives every link that touches a hole the floor weight
 hole's height comes from the paths around it. Until session 6 a steeper normal was clipped
 to 85 degrees instead: a slope of 11.4, 480 um over one 42 um pixel (600 dpi), which the
 pixels next to it followed (the largest height errors of the same-side paintings, up to
-218 um). The slope of a
-normal off by a given angle is off by ``1 / cos^2`` of its slant (130x the flat one's at
-85 degrees), and the normals estimated that steep are mostly wrong ones: on 14 simulated
-paintings (0.001-0.006 % of each) the median of their true slants was 49-70 degrees, their
-median error 25-49 degrees (``docs/accuracy.md``, "Session 6").
+218 um). The slope of a normal off by a given angle is off by ``1 / cos^2`` of its slant
+(130x the flat one's at 85 degrees), and the normals estimated that steep are mostly wrong
+ones: on 14 simulated paintings (0.001-0.006 % of each) the median of their true slants was
+49-70 degrees, their median error 25-49 degrees (``docs/accuracy.md``, "Session 6").
 
 Tiling: why the tiles agree
 ---------------------------
