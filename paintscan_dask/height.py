@@ -39,16 +39,18 @@ height error same side / opposite: 162 / 126 um at 1e-3, 151 / 119 at 1e-4, 142 
 
 Holes
 -----
-A pixel without a normal, or with one steeper than ``max_slope_deg`` (85 degrees), is a hole:
+A pixel without a normal, or with one steeper than ``max_slope_deg`` (80 degrees), is a hole:
 its slope is unknown, not zero. Least squares (and the coarse solve) still integrate it as
 flat, but the robust round gives every link that touches a hole the floor weight, so the
 hole's height comes from the paths around it. Until session 6 a steeper normal was clipped
 to 85 degrees instead: a slope of 11.4, 480 um over one 42 um pixel (600 dpi), which the
 pixels next to it followed (the largest height errors of the same-side paintings, up to
 218 um). The slope of a normal off by a given angle is off by ``1 / cos^2`` of its slant
-(130x the flat one's at 85 degrees), and the normals estimated that steep are mostly wrong
-ones: on 14 simulated paintings (0.001-0.006 % of each) the median of their true slants was
-49-70 degrees, their median error 25-49 degrees (``docs/accuracy.md``, "Session 6").
+(33x the flat one's at 80 degrees), and the normals estimated that steep are mostly wrong
+ones: on 14 simulated paintings (0.002-0.015 % of each) the median of their true slants was
+52-68 degrees, their median error 19-38 degrees. A limit of 85 degrees gave lower mean errors
+(by 0.01-0.28 um) but let through the spikes of normals fitted 75-85 degrees steep: largest
+error 169 um against 105 um at 80 on a fresh painting (``docs/accuracy.md``, "Session 6").
 
 Tiling: why the tiles agree
 ---------------------------
@@ -149,7 +151,7 @@ LASER_FUSIONS = ("residual", "direct")
 INTEGRATORS = ("dct_poisson",)
 DEFAULT_OVERLAP = 128
 DEFAULT_COARSE_MAX_PX = 2048
-DEFAULT_MAX_SLOPE_DEG = 85.0
+DEFAULT_MAX_SLOPE_DEG = 80.0
 DEFAULT_ROBUST_ITERATIONS = 1
 DEFAULT_WEIGHT_FLOOR = 1e-5
 DEFAULT_SCALE_SAMPLE_PX = 1024
@@ -171,7 +173,7 @@ def gradients_from_normals(normal, *, max_slope_deg: float = DEFAULT_MAX_SLOPE_D
         Unit normals (x, y, z), section 3 axes; NaN (or nz <= 0) marks a hole.
     max_slope_deg : float
         Steeper facets are holes too. A slope's error grows as ``1 / cos^2`` of the slant
-        (130x the flat one's at 85 degrees), and the few normals estimated that steep are
+        (33x the flat one's at 80 degrees), and the few normals estimated that steep are
         mostly wrong ones (module notes, "Holes").
 
     Returns

@@ -72,11 +72,11 @@ def test_holes_are_nan_slopes_and_integrate():
     n = normals_from_gradients(np.full((6, 6), 0.1), np.zeros((6, 6)))
     n[:, 2:4, 2:4] = np.nan
     n[2, 0, 0] = -0.1  # facing away: a hole too
-    n[:, 5, 0] = [-np.sin(np.deg2rad(86)), 0, np.cos(np.deg2rad(86))]  # steeper than the 85 deg limit
-    n[:, 5, 1] = [-np.sin(np.deg2rad(84)), 0, np.cos(np.deg2rad(84))]
+    n[:, 5, 0] = [-np.sin(np.deg2rad(81)), 0, np.cos(np.deg2rad(81))]  # steeper than the 80 deg limit
+    n[:, 5, 1] = [-np.sin(np.deg2rad(79)), 0, np.cos(np.deg2rad(79))]
     p, q = gradients_from_normals(n)
     assert np.isnan(p[2, 2]) and np.isnan(q[0, 0]) and np.isnan(p[5, 0])
-    assert p[5, 1] == pytest.approx(np.tan(np.deg2rad(84))) and p[5, 5] == pytest.approx(0.1)
+    assert p[5, 1] == pytest.approx(np.tan(np.deg2rad(79))) and p[5, 5] == pytest.approx(0.1)
     assert np.isfinite(dct_poisson(p, q, pitch_mm=PITCH)).all()
 
 
