@@ -50,7 +50,7 @@ pixels next to it followed (the largest height errors of the same-side paintings
 ones: on 14 simulated paintings (0.002-0.015 % of each) the median of their true slants was
 52-68 degrees, their median error 19-38 degrees. A limit of 85 degrees gave lower mean errors
 (by 0.01-0.28 um) but let through the spikes of normals fitted 75-85 degrees steep: largest
-error 169 um against 105 um at 80 on a fresh painting (``docs/accuracy.md``, "Session 6").
+error 169 um against 108 um at 80 on a fresh painting (``docs/accuracy.md``, "Session 6").
 
 Tiling: why the tiles agree
 ---------------------------
@@ -300,13 +300,13 @@ def robust_poisson(p, q, *, pitch_mm: float, scale_um: float | None, iterations:
     """
     from scipy.sparse.linalg import LinearOperator, cg
 
-    hole = ~(np.isfinite(p) & np.isfinite(q))
-    hole_x, hole_y = hole[:, 1:] | hole[:, :-1], hole[1:, :] | hole[:-1, :]
     gx, gy = _links(p, q, pitch_mm)
     z = _inverse_laplacian(_adjoint_difference(gx, gy))
     shape = z.shape
     if iterations <= 0 or scale_um is None or not scale_um > 0:
         return z
+    hole = ~(np.isfinite(p) & np.isfinite(q))
+    hole_x, hole_y = hole[:, 1:] | hole[:, :-1], hole[1:, :] | hole[:-1, :]
     c = 2.385 * float(scale_um)
     operator = (shape[0] * shape[1],) * 2
     precondition = LinearOperator(operator, matvec=lambda r: _inverse_laplacian(r.reshape(shape), np.float32).ravel())
@@ -365,6 +365,11 @@ def upsample(coarse, factor: int, shape) -> np.ndarray:
     return along(along(coarse, rows, 0), cols, 1)
 
 
+def _coarse_height(p, q, *, pitch_mm, factor):
+    """Least-squares height of the ``factor``-block means of the slopes (holes as zero slope)."""
+    return dct_poisson(block_mean(_hole_free(p), factor), block_mean(_hole_free(q), factor), pitch_mm=pitch_mm * factor)
+
+
 def pinned_window(p, q, target_coarse, *, pitch_mm: float, coarse_factor: int, scale_um: float | None = None,
                   iterations: int = 0, weight_floor: float = DEFAULT_WEIGHT_FLOOR, gain: float = 1.0) -> np.ndarray:
     """Tile kernel: integrate one window and take its low frequencies from the coarse target.
@@ -388,7 +393,7 @@ def pinned_window(p, q, target_coarse, *, pitch_mm: float, coarse_factor: int, s
     """
     f = int(coarse_factor)
     z = robust_poisson(p, q, pitch_mm=pitch_mm, scale_um=scale_um, iterations=iterations, weight_floor=weight_floor)
-    z_cw = dct_poisson(block_mean(_hole_free(p), f), block_mean(_hole_free(q), f), pitch_mm=pitch_mm * f)
+    z_cw = _coarse_height(p, q, pitch_mm=pitch_mm, factor=f)
     target_coarse = np.asarray(target_coarse, dtype=np.float64)
     if target_coarse.shape != z_cw.shape:
         raise ValueError(f"coarse target {target_coarse.shape} does not cover the window's cells {z_cw.shape}")
@@ -579,7 +584,7 @@ def height_global(p, q, *, pitch_mm: float, laser=None, coarse_factor: int | Non
         scale_um = sample_residual_scale(p, q, pitch_mm=pitch_mm)
     z = robust_poisson(p, q, pitch_mm=pitch_mm, scale_um=scale_um, iterations=robust_iterations,
                        weight_floor=weight_floor)
-    z_c = dct_poisson(block_mean(_hole_free(p), f), block_mean(_hole_free(q), f), pitch_mm=pitch_mm * f)
+    z_c = _coarse_height(p, q, pitch_mm=pitch_mm, factor=f)
     target, fusion = coarse_target(z_c, laser, pitch_mm=pitch_mm, coarse_factor=f, fine_shape=p.shape,
                                    fusion=laser_fusion, cutoff_mm=cutoff_mm, cutoff_factor=cutoff_factor,
                                    smoothing=smoothing, fine_heights_at=lambda rc: _bilinear(z, rc),
