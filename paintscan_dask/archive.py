@@ -20,10 +20,10 @@ import numpy as np
 import xarray as xr
 import yaml
 import zarr
-from zarr.codecs import BloscCodec
 
-from .blockstore import reset_progress
+from .blockstore import compressors, reset_progress
 from .errors import ArchiveError
+from .runlog import LOG_FILE
 
 ARCHIVE_FORMAT = "paintscan-archive/1"
 STATUS_COMPLETE = "complete"
@@ -32,18 +32,14 @@ LOCK_FILE = "paintscan.lock"
 CATALOG_ENV = "PAINTSCAN_CATALOG"
 
 
-def compressors():
-    """The codec of every array: blosc-lz4 with bit shuffle, chosen by measurement (docs/performance.md)."""
-    return [BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle")]
-
-
 @contextmanager
 def _quiet():
     """Silence zarr's notes that consolidated metadata is not yet in the v3 spec and that
-    the lock file is no Zarr node (both harmless)."""
+    the lock file and the run log are no Zarr nodes (both harmless)."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*[Cc]onsolidated metadata.*")
-        warnings.filterwarnings("ignore", message=f".*{LOCK_FILE} is not recognized.*")
+        for name in (LOCK_FILE, LOG_FILE):
+            warnings.filterwarnings("ignore", message=f".*{name} is not recognized.*")
         yield
 
 
@@ -70,19 +66,46 @@ def declare(archive, template: xr.Dataset, chunks: dict[str, tuple]) -> None:
             return
         for name in template.data_vars:
             reset_progress(archive, name)
+    coords = {name: {"compressors": compressors()} for name in template.coords}
     encoding = {name: {"chunks": chunks[name], "compressors": compressors()} for name in template.data_vars}
+    encoding.update(_new_only(archive, coords) if exists else coords)
     if exists:
         template = template.assign_attrs(read_attrs(archive))  # to_zarr(mode="a") replaces root attrs
     with _quiet():
         template.to_zarr(archive, mode="a" if exists else "w-", compute=False, zarr_format=3,
-                         encoding=encoding, consolidated=True)
+                         encoding=encoding, consolidated=True, write_empty_chunks=True)
+
+
+def forget(archive, names) -> None:
+    """Delete variables and their progress markers, so that a stage run afresh declares them anew.
+
+    The markers go first: killed halfway, no block of a half-deleted variable counts as written.
+    """
+    for name in names:
+        reset_progress(archive, name)
+    group = zarr.open_group(str(archive), mode="r+", use_consolidated=False)
+    for name in names:
+        if name in group:
+            del group[name]
+    with _quiet():
+        zarr.consolidate_metadata(str(archive))
 
 
 def write_variables(archive, dataset: xr.Dataset) -> None:
     """Write small, in-memory variables (metadata tables) into the archive at once."""
     dataset = dataset.assign_attrs(read_attrs(archive))  # to_zarr(mode="a") replaces root attrs
+    encoding = {name: {"compressors": compressors()} for name in dataset.variables}
     with _quiet():
-        dataset.to_zarr(archive, mode="a", zarr_format=3, consolidated=True)
+        dataset.to_zarr(archive, mode="a", zarr_format=3, consolidated=True, write_empty_chunks=True,
+                        encoding=_new_only(archive, encoding))
+
+
+def _new_only(archive, encoding: dict) -> dict:
+    """The encodings of variables the archive does not hold yet (xarray refuses one for an existing variable)."""
+    group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
+    with _quiet():
+        existing = set(group.array_keys())
+    return {name: value for name, value in encoding.items() if name not in existing}
 
 
 def read_attrs(archive) -> dict:

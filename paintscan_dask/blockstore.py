@@ -19,9 +19,16 @@ import dask
 import dask.array as da
 import numpy as np
 import zarr
+from zarr.codecs import BloscCodec, Crc32cCodec
 
 PROGRESS_GROUP = "paintscan_progress"
 MAX_BLOCKS_PER_COMPUTE = 256
+
+
+def compressors():
+    """The codecs of every archive array: blosc-lz4 with bit shuffle, chosen by measurement
+    (docs/performance.md), then a CRC-32C checksum of each chunk, so that ``verify`` finds a flipped byte."""
+    return [BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle"), Crc32cCodec()]
 
 
 def _marker_path(name: str) -> str:
@@ -36,15 +43,25 @@ def reset_progress(archive, name: str) -> None:
         del group[name]
 
 
-def finished_blocks(archive, name: str, numblocks) -> np.ndarray:
-    """Boolean array of shape ``numblocks``: which blocks of ``name`` are written."""
+def block_edges(chunks) -> list[list[int]]:
+    """Where the blocks of dask ``chunks`` start and end along each axis (px), as stored with the markers."""
+    return [np.cumsum((0,) + tuple(int(s) for s in sizes)).tolist() for sizes in chunks]
+
+
+def finished_blocks(archive, name: str, chunks) -> np.ndarray:
+    """Which blocks of ``name``, blocked by dask ``chunks``, are written: bool, one entry per block.
+
+    The markers record the blocks' edges (attribute ``edges``); markers of another blocking are
+    started afresh.
+    """
     root = zarr.open_group(str(archive), mode="r+", use_consolidated=False)
     group = root.require_group(PROGRESS_GROUP)
-    numblocks = tuple(int(n) for n in numblocks)
-    if name in group and group[name].shape == numblocks:
+    numblocks = tuple(len(sizes) for sizes in chunks)
+    edges = block_edges(chunks)
+    if name in group and group[name].shape == numblocks and group[name].attrs.get("edges", edges) == edges:
         return np.asarray(group[name][...], dtype=bool)
-    marker = group.create_array(name, shape=numblocks, chunks=(1,) * len(numblocks), dtype=bool,
-                                fill_value=False, overwrite=True)
+    marker = group.create_array(name, shape=numblocks, chunks=(1,) * len(numblocks), dtype=bool, fill_value=False,
+                                overwrite=True, attributes={"edges": edges}, compressors=compressors())
     return np.zeros(marker.shape, dtype=bool)
 
 
@@ -57,14 +74,20 @@ def check_alignment(chunks, target: zarr.Array) -> None:
                              f"Zarr chunks of {zchunk} in an array of {length}")
 
 
+def _writable(archive: str, path: str) -> zarr.Array:
+    """An archive array opened for writing every chunk, fill-valued ones too: a chunk missing from
+    the store then always means damage (``verify``), never "all fill value"."""
+    return zarr.open_array(archive, path=path, mode="r+").with_config({"write_empty_chunks": True})
+
+
 def _write_block(block, *, archive: str, parts: tuple, block_info=None):
     info = block_info[0]
     region = tuple(slice(a, b) for a, b in info["array-location"])
     for variable, index in parts:
-        target = zarr.open_array(archive, path=variable, mode="r+")
+        target = _writable(archive, variable)
         target[_part_region(region, index)] = np.asarray(block[index]).astype(target.dtype, copy=False)
     for variable, index in parts:  # only once every part is written
-        done = zarr.open_array(archive, path=_marker_path(variable), mode="r+")
+        done = _writable(archive, _marker_path(variable))
         done[_part_region(tuple(slice(i, i + 1) for i in info["chunk-location"]), index)] = True
     return np.ones((1,) * block.ndim, dtype=bool)
 
@@ -154,18 +177,18 @@ def store_parts(source: da.Array, archive, parts: dict, *, progress=None) -> int
     """
     archive = str(Path(archive).resolve())  # workers of a cluster may start elsewhere
     parts = {variable: _part_index(index) for variable, index in parts.items()}
-    grids = {}
+    layouts = {}
     for variable, index in parts.items():
         target = zarr.open_array(archive, path=variable, mode="r")
         shape, chunks = _part_layout(source, index)
         if shape != tuple(target.shape):
             raise ValueError(f"{variable}: source shape {shape} differs from the archive's {target.shape}")
         check_alignment(chunks, target)
-        grids[variable] = tuple(len(sizes) for sizes in chunks)
+        layouts[variable] = chunks
     done = np.ones(source.numblocks, dtype=bool)
     for variable in parts:
         # indexed axes hold one block: the part's grid is the source's without some axes of length 1
-        done &= finished_blocks(archive, variable, grids[variable]).reshape(source.numblocks)
+        done &= finished_blocks(archive, variable, layouts[variable]).reshape(source.numblocks)
     written = da.map_blocks(_write_block, source, archive=archive, parts=tuple(parts.items()), dtype=bool,
                             chunks=tuple((1,) * n for n in source.numblocks),
                             meta=np.empty((0,) * source.ndim, dtype=bool))

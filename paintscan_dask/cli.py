@@ -9,10 +9,11 @@ import sys
 import time
 from pathlib import Path
 
-from .errors import PaintscanError
+from .errors import InternalError, PaintscanError
 
 DEMO_SIZE = 2048
 DEMO_SEED = 2026
+DIRECTIONS_DEG = (0, 45, 90, 135, 180, 225, 270, 315)  # simulate.writer.DIRECTIONS_DEG (not imported: --help stays fast)
 DEFAULT_DASHBOARD_PORT = 8787  # pipeline.DEFAULT_DASHBOARD_PORT (not imported: --help stays fast)
 
 log = logging.getLogger("paintscan")
@@ -27,13 +28,32 @@ def _progress_factory():
     return lambda: ProgressBar(out=sys.stderr, minimum=1.0)
 
 
+def _scan_size(text: str):
+    """``N`` or ``ROWSxCOLS`` as an int or a (rows, cols) pair."""
+    try:
+        parts = [int(part) for part in text.lower().split("x")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (1, 2):
+        raise argparse.ArgumentTypeError(f"{text!r}: give N or ROWSxCOLS, e.g. 512 or 263x300")
+    return parts[0] if len(parts) == 1 else tuple(parts)
+
+
+def _angles(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give angles in degrees separated by commas") from None
+
+
 def _simulate(args) -> None:
     from .simulate import simulate_scanset
 
     start = time.perf_counter()
     out = simulate_scanset(args.out, size=args.size, seed=args.seed, geometry=args.geometry,
                            placement_deg=args.placement_deg, placement_mm=args.placement_mm, dpi=args.dpi,
-                           paints=args.paints)
+                           paints=args.paints, directions_deg=args.directions,
+                           reference_direction=args.reference_direction)
     log.info("simulated scan set written to %s in %.1f s", out, time.perf_counter() - start)
 
 
@@ -42,7 +62,8 @@ def _run(args, workflow_name=None) -> None:
 
     workflow = load_workflow(workflow_name or args.workflow, args.set)
     with scheduler(args.cluster, args.scheduler, dashboard_port=args.dashboard_port) as client:
-        archive = run(args.scanset, args.output, workflow=workflow, progress=None if client else _progress_factory())
+        archive = run(args.scanset, args.output, workflow=workflow, redo_from=getattr(args, "redo_from", None),
+                      progress=None if client else _progress_factory())
     log.info("archive written to %s", archive)
 
 
@@ -63,6 +84,15 @@ def _demo(args) -> None:
     log.info("report written to %s", report)
 
 
+def _verify(args) -> int:
+    from .verify import verify_archive
+
+    report = verify_archive(args.archive, progress=log.info if not args.quiet else None)
+    for line in report.lines():
+        print(line)
+    return 0 if report.ok else 1
+
+
 def _report(args) -> None:
     from .report import write_report
 
@@ -73,12 +103,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="paintscan", description=(
         "Spectral reflectance, surface normals and height of paintings scanned on a six-band flatbed scanner."))
     parser.add_argument("-q", "--quiet", action="store_true", help="print errors only")
+    parser.add_argument("--debug", action="store_true", help="print the traceback of a failure, too")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     sim = commands.add_parser("simulate", help="write a synthetic scan set with ground truth",
                               description="Write a physically simulated six-band scan set (with its ground truth).")
     sim.add_argument("out", help="folder to write the scan set into")
-    sim.add_argument("--size", type=int, required=True, help="scan size N (each scan is N x N px)")
+    sim.add_argument("--size", type=_scan_size, required=True, metavar="N | ROWSxCOLS",
+                     help="scan size: N for N x N px, or rows x columns, e.g. 263x300")
     sim.add_argument("--seed", type=int, required=True, help="random seed of the painting and placement")
     sim.add_argument("--geometry", choices=["same", "opposite"], default="same",
                      help="both lamps on one side of the bed, or on opposite sides (default: same)")
@@ -86,6 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--placement-mm", type=float, default=2.0, help="largest translation error (mm)")
     sim.add_argument("--dpi", type=float, default=600.0, help="scan resolution (default 600)")
     sim.add_argument("--paints", default="colorchecker", help="measured reflectance set the paints come from")
+    sim.add_argument("--directions", type=_angles, default=DIRECTIONS_DEG, metavar="A,B,C,...",
+                     help="nominal rotations in degrees, at least 3 (default: every 45 degrees from 0)")
+    sim.add_argument("--reference-direction", type=float, metavar="DEG",
+                     help="the direction whose scan frame is the painting frame (default: the first)")
     sim.set_defaults(func=_simulate)
 
     for name, workflow, text in (("ingest", "ingest", "ingest the scans of a scan set into an archive"),
@@ -96,7 +133,11 @@ def build_parser() -> argparse.ArgumentParser:
         if workflow is None:
             sub.add_argument("--workflow", help="workflow file, or the name of a shipped one (default: archive)")
         sub.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE",
-                         help="override a workflow parameter (repeatable)")
+                         help="override a workflow parameter (repeatable); a finished stage given other "
+                              "parameters is rerun, with every stage that reads it")
+        if workflow is None:
+            sub.add_argument("--from", dest="redo_from", metavar="STAGE",
+                             help="rerun this stage and every later one, even if finished")
         where = sub.add_mutually_exclusive_group()
         where.add_argument("--cluster", choices=["local"],
                            help="start a dask.distributed LocalCluster of process workers (prints the dashboard URL)")
@@ -105,6 +146,13 @@ def build_parser() -> argparse.ArgumentParser:
                          help=f"port of the --cluster local dashboard on 127.0.0.1 (default {DEFAULT_DASHBOARD_PORT}; "
                               "0: any free port; the real address is printed)")
         sub.set_defaults(func=lambda args, workflow=workflow: _run(args, workflow))
+
+    verify = commands.add_parser("verify", help="check that every chunk of an archive is present and intact",
+                                 description="Read every chunk of every variable of an archive: present, "
+                                             "decodable, checksum right, and consistent with the stage records. "
+                                             "Exit status 0: intact and complete; 1: damaged or unfinished.")
+    verify.add_argument("archive", help="archive (path or catalog name)")
+    verify.set_defaults(func=_verify)
 
     report = commands.add_parser("report", help="an HTML report of an archive (Table 1, Fig. 8-10)",
                                  description="Write an HTML report of an archive: accuracy and figures.")
@@ -121,22 +169,58 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+def _terminal_logging(quiet: bool) -> None:
+    """paintscan's own messages on stderr, prefixed; INFO and up (WARNING and up when quiet)."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("paintscan: %(message)s"))
+    handler.setLevel(logging.WARNING if quiet else logging.INFO)
+    logger = logging.getLogger("paintscan")
+    logger.handlers[:] = [handler]
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
+
+
 def main(argv=None) -> int:
+    """Run one command; the exit status is 0 (done), 1 (verify found damage), 2 (the input, the
+    parameters or the machine stopped it: the message says what to do), 3 (a bug) or 130 (interrupted)."""
     args = build_parser().parse_args(argv)
-    # dask.distributed logs every worker start and stop at INFO through our handler; keep its warnings
-    # only (read when dask is first imported, and inherited by the worker processes; the variable wins)
+    # dask.distributed logs every worker start and stop at INFO; keep its warnings only (read when dask
+    # is first imported, and inherited by the worker processes; the variable wins)
     os.environ.setdefault("DASK_DISTRIBUTED__LOGGING__DISTRIBUTED", "warning")
-    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
-                        format="paintscan: %(message)s", stream=sys.stderr)
+    _terminal_logging(args.quiet)
     try:
-        args.func(args)
+        status = args.func(args)
     except PaintscanError as exc:
+        _debug_traceback(args)
         print(f"paintscan: error: {exc}", file=sys.stderr)
         return 2
+    except InternalError as exc:
+        _debug_traceback(args)
+        print(f"paintscan: error: {exc}", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         print("paintscan: interrupted; run the same command again to resume", file=sys.stderr)
         return 130
-    return 0
+    except Exception as exc:
+        _debug_traceback(args)
+        hint = "" if args.debug else "; rerun with --debug for the traceback"
+        print(f"paintscan: error: a bug in paintscan ({type(exc).__name__}: {exc}){hint}; please report it",
+              file=sys.stderr)
+        return 3
+    return status or 0
+
+
+def _debug_traceback(args) -> None:
+    if args.debug:
+        import traceback
+
+        traceback.print_exc(file=sys.stderr)
 
 
 if __name__ == "__main__":

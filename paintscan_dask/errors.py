@@ -20,3 +20,20 @@ class ArchiveError(PaintscanError):
 
 class RegistrationError(PaintscanError):
     """A direction could not be registered to the reference."""
+
+
+class StageError(PaintscanError):
+    """A stage stopped on its data, its parameters or its surroundings (disk, memory): the user can act."""
+
+    def __init__(self, stage: str, problem: str):
+        self.stage = stage
+        super().__init__(f"stage {stage}: {problem}")
+
+
+class InternalError(Exception):
+    """A stage failed on what can only be a bug; the traceback is in the run log."""
+
+    def __init__(self, stage: str, log_path, cause: BaseException):
+        self.stage, self.log_path = stage, str(log_path)
+        super().__init__(f"stage {stage} failed on a bug in paintscan ({type(cause).__name__}: {cause}); "
+                         f"the traceback is in {self.log_path}; please report it with that file")

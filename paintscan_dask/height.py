@@ -137,7 +137,9 @@ import dask.array as da
 import numpy as np
 from scipy import fft, ndimage
 
+from .chunking import axis_depths, stored_chunks, with_halo_blocks
 from .conventions import UM_PER_MM
+from .parameters import Choice, Integer, Number
 
 GAUSSIAN_SIGMA_PER_CUTOFF = float(np.sqrt(np.log(2.0) / 2.0) / np.pi)
 """sigma / lambda_c of the Gaussian low-pass with 50 % transmission at lambda_c (0.1874)."""
@@ -657,18 +659,6 @@ def _slopes_block(normal, *, max_slope_deg):
     return np.stack(gradients_from_normals(normal, max_slope_deg=max_slope_deg))
 
 
-def _check_layout(chunks, depth, blend, f):
-    for axis, sizes in enumerate(chunks):
-        if len(sizes) == 1:
-            continue
-        if any(s % f for s in sizes[:-1]):
-            raise ValueError(f"chunks {sizes} along axis {axis} must be multiples of coarse_factor={f} "
-                             "(except the last); rechunk")
-        if min(sizes) < max(depth, 2 * blend):
-            raise ValueError(f"chunks {sizes} along axis {axis}: every chunk must be >= overlap={depth}; "
-                             "rechunk (e.g. merge a small last chunk) or lower overlap")
-
-
 def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, overlap: int = DEFAULT_OVERLAP,
                 coarse_factor: int | None = None, coarse_max_px: int = DEFAULT_COARSE_MAX_PX,
                 laser_fusion: str = "residual", cutoff_mm: float | None = None, cutoff_factor: float = 2.0,
@@ -689,9 +679,9 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
         Laser points: x_mm, y_mm, height_um (painting frame). Without it the
         height has mean ~0.
     overlap : int
-        Halo of every tile (px, a multiple of the coarse factor); tiles are
-        blended over ``overlap`` px centred on each chunk border. Chunks must be
-        at least this large.
+        Halo of every tile (px), rounded up to an even number of coarse cells; tiles are
+        blended over ``overlap`` px centred on each block border. Blocks narrower than
+        it are merged with their neighbour (``chunking.halo_blocks``), so any chunking works.
     coarse_factor : int, optional
         Block size of the coarse global solve (power of two); default: the
         smallest one whose grid fits ``coarse_max_px`` a side.
@@ -720,7 +710,7 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
     Returns
     -------
     dask.array.Array (y, x) float32
-        Height in um, chunked like the input. Building it runs the coarse
+        Height in um, in the blocks of ``chunking.halo_blocks``. Building it runs the coarse
         global solve (a small computation: block means of the slopes) now.
     """
     from dask.base import tokenize
@@ -745,10 +735,12 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
     if f < 1 or f & (f - 1):
         raise ValueError(f"coarse_factor={f} must be a power of two")
     depth = int(overlap)
-    if depth < 0 or depth % f or depth % 2:
-        raise ValueError(f"overlap={overlap} must be an even multiple of coarse_factor={f}")
+    if depth < 0:
+        raise ValueError(f"overlap={overlap} must not be negative")
+    depth = 2 * f * -(-depth // (2 * f))  # an even number of coarse cells
     blend = depth // 2
-    _check_layout(p.chunks, depth, blend, f)
+    p = with_halo_blocks(p, {0: depth, 1: depth}, multiple=f)
+    q = q.rechunk(p.chunks)
 
     # the coarse global solve (computed now: a few megapixels at most)
     coarse_chunks = tuple(tuple(-(-s // f) for s in sizes) for sizes in p.chunks)
@@ -785,13 +777,15 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
     ext_chunks = tuple(tuple(s + blend * (i > 0) + blend * (i < len(sizes) - 1) for i, s in enumerate(sizes))
                        for sizes in p.chunks)
     token = tokenize(p, q, target, pitch_mm, f, depth, pinning)
+    fine_depth = axis_depths(p.chunks, depth)
     pinned = da.map_overlap(
-        _stage_pinned, p, q, target_da, depth=[{0: depth, 1: depth}] * 2 + [{0: depth // f, 1: depth // f}],
+        _stage_pinned, p, q, target_da,
+        depth=[fine_depth] * 2 + [{axis: d // f for axis, d in fine_depth.items()}],
         boundary="none", trim=False, chunks=ext_chunks, dtype=np.float64, align_arrays=False,
         pitch_mm=pitch_mm, coarse_factor=f, halo=depth, blend=blend, core_chunks=p.chunks, window=pinning,
         name="paintscan-height-tiles-" + token)
     height = da.map_overlap(
-        _stage_blend, pinned, depth={0: blend, 1: blend}, boundary="none", trim=False, chunks=p.chunks,
+        _stage_blend, pinned, depth=axis_depths(p.chunks, blend), boundary="none", trim=False, chunks=p.chunks,
         dtype=np.float32, blend=blend, core_chunks=p.chunks, name="paintscan-height-" + token)
     if return_info:
         return height, {"coarse_factor": f, **fusion, "overlap": depth, "blend_px": 2 * blend,
@@ -873,6 +867,12 @@ def synthetic_relief(shape, *, pitch_mm: float, seed: int = 0, n_strokes: int = 
 
 
 
+PARAMETERS = {"overlap": Integer(minimum=0, maximum=4096, even=True), "laser_fusion": Choice(*LASER_FUSIONS),
+              "cutoff_factor": Number(above=0), "smoothing": Number(minimum=0),
+              "max_slope_deg": Number(above=0, below=90), "robust_iterations": Integer(minimum=0, maximum=20),
+              "weight_floor": Number(above=0, maximum=1), "relief_gain": Number(above=0, optional=True)}
+
+
 def height_stage(scanset, archive, *, progress=None, overlap: int = DEFAULT_OVERLAP,
                  laser_fusion: str = "residual", cutoff_factor: float = 2.0, smoothing: float = 0.0,
                  max_slope_deg: float = DEFAULT_MAX_SLOPE_DEG, robust_iterations: int = DEFAULT_ROBUST_ITERATIONS,
@@ -897,5 +897,5 @@ def height_stage(scanset, archive, *, progress=None, overlap: int = DEFAULT_OVER
     attrs = {"units": "um", "long_name": "surface height toward the sensor",
              **{k: v for k, v in info.items() if isinstance(v, (int, float, str))}}
     template = xr.Dataset({"height": (("y", "x"), height, attrs)})
-    archive_io.declare(archive, template, {"height": height.chunksize})
+    archive_io.declare(archive, template, {"height": stored_chunks(height.chunks)})
     store_blocks(height, archive, "height", progress=progress)

@@ -24,6 +24,7 @@ from . import archive as archive_io
 from .blockstore import store_blocks
 from .conventions import CHANNELS, WAVELENGTHS, pixel_centres_mm
 from .errors import PaintscanError
+from .parameters import Integer
 from .scanset import ScanSet
 from .tiffio import read_window
 
@@ -62,13 +63,6 @@ def check_bin(factor) -> int:
         raise PaintscanError(f"ingest bin {factor!r}: give a whole number of scan pixels >= 1 "
                              "(1 keeps full resolution)")
     return int(factor)
-
-
-def check_parameters(*, chunk=RAW_CHUNK, bin=1) -> int:
-    """Refuse bad parameters of the ingest stage before any work (``pipeline`` calls it); the bin factor."""
-    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
-        raise PaintscanError(f"ingest chunk {chunk!r}: give a whole number of pixels >= 1")
-    return check_bin(bin)
 
 
 def binned_length(length: int, factor: int) -> int:
@@ -270,6 +264,9 @@ def calibration_variables(scanset: ScanSet) -> xr.Dataset:
     return xr.Dataset(variables, coords={k: coords[k] for k in ("band", "wavelength")})
 
 
+PARAMETERS = {"chunk": Integer(minimum=1, maximum=16384), "bin": Integer(minimum=1)}
+
+
 def ingest(scanset: ScanSet, archive, *, chunk: int = RAW_CHUNK, bin: int = 1, progress=None) -> None:
     """Write ``raw`` and ``white_raw`` (and the calibration tables) into ``archive``.
 
@@ -284,7 +281,7 @@ def ingest(scanset: ScanSet, archive, *, chunk: int = RAW_CHUNK, bin: int = 1, p
 
     Resumable: blocks written by an interrupted earlier call are not read again.
     """
-    factor = check_parameters(chunk=chunk, bin=bin)
+    factor = check_bin(bin)
     # the archive's grid before any variable on it: every later stage reads its pitch from here
     archive_io.update_attrs(archive, pixel_pitch_mm=scanset.pixel_pitch_mm * factor,
                             scan_pixel_pitch_mm=scanset.pixel_pitch_mm, bin=factor)

@@ -73,6 +73,7 @@ from __future__ import annotations
 import numpy as np
 
 from .instrument import fit_luminance
+from .parameters import Choice, Integer, Number
 
 LUMINANCE_METHODS = ("per_lamp", "six_band")
 ALBEDO_MODELS = ("per_lamp", "shared")
@@ -417,6 +418,10 @@ def normal_map_legend(size: int = 129, **options) -> np.ndarray:
     n = np.stack([x, y, np.sqrt(np.clip(1 - r2, 0, 1))])
     n[:, r2 > 1] = np.nan
     return normal_map_rgb(n, **options)
+
+
+PARAMETERS = {"albedo_model": Choice(*ALBEDO_MODELS), "min_rcond": Number(above=0, below=1),
+              "refine": Integer(minimum=0, maximum=20)}
 
 
 def normals_stage(scanset, archive, *, progress=None, albedo_model: str = "per_lamp",

@@ -1,17 +1,26 @@
-"""Running a workflow on an archive: order, parameters, resumption, locking, timings, scheduling.
+"""Running a workflow on an archive: order, parameters, identities, resumption, errors, scheduling.
 
-A stage is a plain function ``stage(scanset, archive, *, progress, **params)``
-registered in ``STAGES``; a workflow file (``workflows/*.yaml``) lists the
-stages to run and their parameters. This module alone decides which stages
-run, records each one's completion and timing in the archive's root
-attributes, and marks the archive complete at the end, so that an
-interrupted run never leaves an archive that looks finished.
+A stage is a plain function ``stage(scanset, archive, *, progress, **params)`` registered in
+``STAGES`` with what it may be given (``PARAMETERS`` of its module), the stages whose outputs
+it reads and the variables it writes. A workflow file (``workflows/*.yaml``) lists the stages
+to run and their parameters; they are all checked when it is loaded, before any archive is
+touched.
+
+This module alone decides what runs. Every stage has an *identity*: a digest of its checked
+parameters and the identities of the stages it reads. A finished stage whose identity is
+unchanged is skipped; one whose parameters or inputs changed is run again, with every stage
+that reads it (as make does with changed inputs), and the log says which and why; an
+unfinished one resumes from its finished blocks, or starts afresh if its identity changed.
+The archive is marked complete only at the end, so an interrupted run never leaves an archive
+that looks finished. Failures are sorted into the user's (``StageError``, exit 2) and bugs
+(``InternalError``, exit 3), with the traceback in the run log (``runlog``).
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
-import inspect
+import json
 import logging
 import sys
 import time
@@ -24,34 +33,38 @@ import dask
 import yaml
 
 from . import archive as archive_io
-from .errors import ArchiveError, PaintscanError
-from .height import height_stage
-from .ingest import check_parameters as check_ingest_parameters
-from .ingest import ingest
-from .normals import normals_stage
-from .reflectance import reflectance_stage
-from .register import register
+from . import height, ingest, normals, parameters, reflectance, register, select, warp
+from .errors import ArchiveError, InternalError, PaintscanError, StageError
+from .runlog import TRACE_LOGGER, run_log
 from .scanset import SCANSET_FILE, ScanSet, load_scanset
-from .select import select
-from .warp import warp
 
 log = logging.getLogger("paintscan")
+trace = logging.getLogger(TRACE_LOGGER)
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A stage of the method, as the pipeline sees it."""
+
+    function: object
+    parameters: dict  # name -> spec (``parameters``)
+    requires: tuple = ()  # stages whose outputs it reads
+    uses: tuple = ()  # stages whose outputs it reads when the archive has them (else it recomputes them)
+    outputs: tuple = ()  # variables written block by block (``blockstore``): reset when it runs afresh
 
 
 STAGES = {
-    "ingest": ingest,
-    "register": register,
-    "warp": warp,
-    "select": select,
-    "normals": normals_stage,
-    "reflectance": reflectance_stage,
-    "height": height_stage,
+    "ingest": Stage(ingest.ingest, ingest.PARAMETERS, outputs=("raw", "white_raw")),
+    "register": Stage(register.register, register.PARAMETERS, requires=("ingest",)),
+    "warp": Stage(warp.warp, warp.PARAMETERS, requires=("register",), outputs=("aligned", "saturated")),
+    "select": Stage(select.select, select.PARAMETERS, requires=("register",), uses=("warp",), outputs=("valid",)),
+    "normals": Stage(normals.normals_stage, normals.PARAMETERS, requires=("select",), uses=("warp",),
+                     outputs=("normal", "albedo")),
+    "reflectance": Stage(reflectance.reflectance_stage, reflectance.PARAMETERS, requires=("select", "normals"),
+                         uses=("warp",), outputs=("reflectance", "rgb")),
+    "height": Stage(height.height_stage, height.PARAMETERS, requires=("normals",), outputs=("height",)),
 }
-"""Every stage by name; a workflow picks and orders them."""
-
-PARAMETER_CHECKS = {"ingest": check_ingest_parameters}
-"""Stages whose parameter values are checked when a workflow is loaded, before any archive is touched:
-a value refused only once the stage ran would already be recorded in the archive."""
+"""Every stage by name, in the order of the method; a workflow picks and orders them."""
 
 DEFAULT_WORKFLOW = "archive"
 
@@ -65,27 +78,23 @@ class Workflow:
 
 def stage_parameters(stage: str) -> dict:
     """The parameters a stage accepts, with their defaults."""
-    signature = inspect.signature(STAGES[stage])
-    return {name: p.default for name, p in signature.parameters.items()
-            if p.kind is p.KEYWORD_ONLY and name != "progress"}
+    return parameters.defaults(STAGES[stage].function)
 
 
-def _check_workflow(workflow: Workflow, where) -> Workflow:
-    for stage, params in workflow.stages.items():
-        if stage not in STAGES:
-            raise PaintscanError(f"{where}: unknown stage {stage!r}; stages: {', '.join(STAGES)}")
-        accepted = stage_parameters(stage)
-        unknown = sorted(set(params) - set(accepted))
-        if unknown:
-            raise PaintscanError(f"{where}: stage {stage!r} has no parameter(s) {', '.join(unknown)}; "
-                                 f"it takes: {', '.join(accepted) or 'none'}")
-        if stage in PARAMETER_CHECKS:
-            PARAMETER_CHECKS[stage](**params)
-    return workflow
+def checked(workflow: Workflow, where) -> Workflow:
+    """``workflow`` with every stage's parameters checked and completed with the defaults."""
+    stages = {}
+    for name, params in workflow.stages.items():
+        if name not in STAGES:
+            raise PaintscanError(f"{where}: unknown stage {name!r}; stages: {', '.join(STAGES)}")
+        if not isinstance(params, dict):
+            raise PaintscanError(f"{where}: stage {name} maps to {params!r}; give {{parameter: value}}")
+        stages[name] = parameters.check(name, STAGES[name].function, STAGES[name].parameters, params)
+    return Workflow(workflow.name, stages, workflow.description)
 
 
 def load_workflow(name_or_path=None, overrides=()) -> Workflow:
-    """A workflow by file path or by the name of a shipped one (``workflows/NAME.yaml``).
+    """A workflow by file path or by the name of a shipped one (``workflows/NAME.yaml``), checked.
 
     ``overrides`` are ``"stage.param=value"`` strings; values are read as YAML.
     """
@@ -99,11 +108,12 @@ def load_workflow(name_or_path=None, overrides=()) -> Workflow:
         path = Path(str(shipped))
     try:
         spec = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
         raise PaintscanError(f"{path}: malformed YAML ({exc})") from None
     if not isinstance(spec, dict) or not isinstance(spec.get("stages"), dict):
         raise PaintscanError(f"{path}: a workflow maps 'stages' to {{stage: {{param: value}}}}")
-    stages = {stage: dict(params or {}) for stage, params in spec["stages"].items()}
+    stages = {stage: dict(params or {}) if isinstance(params, dict) or params is None else params
+              for stage, params in spec["stages"].items()}
     for override in overrides:
         key, sep, value = override.partition("=")
         stage, dot, param = key.partition(".")
@@ -111,9 +121,12 @@ def load_workflow(name_or_path=None, overrides=()) -> Workflow:
             raise PaintscanError(f"--set {override!r}: write STAGE.PARAM=VALUE")
         if stage not in stages:
             raise PaintscanError(f"--set {override!r}: stage {stage!r} is not in workflow {path.stem}")
-        stages[stage][param] = yaml.safe_load(value)
+        try:
+            stages[stage][param] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            raise PaintscanError(f"--set {override!r}: {value!r} is not a value (YAML)") from None
     workflow = Workflow(name=path.stem, stages=stages, description=str(spec.get("description", "")))
-    return _check_workflow(workflow, path)
+    return checked(workflow, path)
 
 
 DEFAULT_DASHBOARD_PORT = 8787
@@ -227,30 +240,161 @@ def _record(archive: Path, stage: str, **record) -> None:
     archive_io.update_attrs(archive, paintscan_stages=stages)
 
 
-def _check_params_unchanged(stage: str, record: dict, params: dict) -> None:
-    recorded = record.get("params", {})
-    if recorded != params:
-        raise ArchiveError(f"stage {stage} ran earlier with parameters {recorded}, now asked for "
-                           f"{params}; write to a new archive to change them")
+def identity(stage: str, params: dict, inputs: dict) -> str:
+    """A stage's identity: a digest of its parameters and its inputs' identities."""
+    text = json.dumps({"stage": stage, "params": params, "inputs": inputs}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def run(scanset_path, archive, *, workflow: Workflow | None = None, stages=None, progress=None) -> Path:
+@dataclass(frozen=True)
+class Step:
+    """What the run does with one stage, and why."""
+
+    stage: str
+    params: dict
+    identity: str
+    inputs: dict  # input stage -> its identity
+    action: str  # "skip", "run", "resume" or "rerun"
+    reason: str = ""
+
+
+def plan(workflow: Workflow, records: dict, *, selected=None, redo_from: str | None = None) -> list[Step]:
+    """The steps of a run of ``workflow`` on an archive whose stage records are ``records``.
+
+    ``selected`` limits the run to some of the workflow's stages; ``redo_from`` reruns that stage
+    and every later one of the workflow whatever their records say.
+    """
+    order = list(workflow.stages)
+    if redo_from is not None and redo_from not in order:
+        raise PaintscanError(f"--from {redo_from}: not a stage of workflow {workflow.name} ({', '.join(order)})")
+    redo = set(order[order.index(redo_from):]) if redo_from else set()
+    identities, steps = {}, []
+    for name in order:
+        stage = STAGES[name]
+        inputs = {}
+        for dep in stage.requires + stage.uses:
+            if dep in identities:
+                inputs[dep] = identities[dep]
+            elif records.get(dep, {}).get("status") == "complete" and "identity" in records[dep]:
+                inputs[dep] = records[dep]["identity"]
+            elif dep in stage.requires:
+                raise PaintscanError(f"stage {name} reads what stage {dep} writes: add {dep} to the workflow "
+                                     "or run it on this archive first")
+        params = workflow.stages[name]
+        identities[name] = ident = identity(name, params, inputs)
+        if selected is not None and name not in selected:
+            continue
+        record = records.get(name, {})
+        if name in redo:
+            step = Step(name, params, ident, inputs, "rerun", f"--from {redo_from}")
+        elif not record:
+            step = Step(name, params, ident, inputs, "run")
+        elif record.get("identity") == ident:
+            step = Step(name, params, ident, inputs, "skip" if record.get("status") == "complete" else "resume")
+        else:
+            step = Step(name, params, ident, inputs, "rerun", _why_changed(record, params, inputs))
+        steps.append(step)
+    return steps
+
+
+def _why_changed(record: dict, params: dict, inputs: dict) -> str:
+    before = record.get("params", {})
+    changed = [f"{k} {before.get(k)!r} -> {params.get(k)!r}" for k in sorted(set(before) | set(params))
+               if before.get(k) != params.get(k)]
+    if changed and "identity" in record:
+        return "parameters changed: " + ", ".join(changed)
+    moved = sorted(dep for dep, ident in inputs.items() if record.get("inputs", {}).get(dep) != ident)
+    if moved and "identity" in record:
+        return "input(s) changed: " + ", ".join(moved)
+    return "recorded by another version of paintscan"
+
+
+def _stale_dependants(records: dict, steps: list[Step]) -> list[str]:
+    """Finished stages outside this run whose inputs it changes: they no longer match the archive."""
+    changed = {step.stage for step in steps if step.action in ("run", "rerun")}
+    planned = {step.stage for step in steps}
+    stale = []
+    for name in STAGES:  # in the method's order, so that staleness passes down the chain
+        record = records.get(name, {})
+        if name in planned or record.get("status") != "complete":
+            continue
+        if changed & set(record.get("inputs", {})):
+            stale.append(name)
+            changed.add(name)
+    return stale
+
+
+def _describe(steps: list[Step]) -> None:
+    redone = [s for s in steps if s.action == "rerun"]
+    for step in redone:
+        log.info("%s: %s; rerunning it", step.stage, step.reason)
+    for step in steps:
+        trace.info("stage %s: %s, identity %s, parameters %s, inputs %s", step.stage, step.action, step.identity,
+                   json.dumps(step.params, default=str), step.inputs)
+
+
+def _failure(stage: str, exc: BaseException, archive: Path) -> Exception:
+    """The exception to report for ``exc`` raised by a stage."""
+    if isinstance(exc, PaintscanError):
+        return StageError(stage, str(exc))
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return StageError(stage, f"no space left on the disk of {archive}; free some space and run the same "
+                                 "command again: it goes on from the blocks already written")
+    if isinstance(exc, OSError):
+        where = f" ({exc.filename})" if exc.filename else ""
+        return StageError(stage, f"{exc.strerror or exc}{where}; fix that and run the same command again")
+    if isinstance(exc, MemoryError):
+        return StageError(stage, "out of memory; close other programs or lower the chunk parameters "
+                                 "(e.g. --set warp.chunk=256), then run the same command again")
+    return InternalError(stage, archive / "paintscan.log", exc)
+
+
+def _run_stage(step: Step, scanset: ScanSet, archive: Path, progress) -> None:
+    stage = STAGES[step.stage]
+    if step.action in ("run", "rerun"):  # before the record: killed in between, the rerun deletes again
+        archive_io.forget(archive, stage.outputs)
+    log.info("%s: %s", step.stage, "resuming" if step.action == "resume" else "running")
+    _record(archive, step.stage, status="running", started=archive_io.now_iso(), params=step.params,
+            identity=step.identity, inputs=step.inputs, error=None)
+    start = time.perf_counter()
+    try:
+        stage.function(scanset, archive, progress=progress, **step.params)
+    except KeyboardInterrupt:
+        _record(archive, step.stage, status="interrupted")
+        raise
+    except Exception as exc:
+        failure = _failure(step.stage, exc, archive)
+        trace.error("stage %s failed after %.1f s", step.stage, time.perf_counter() - start, exc_info=exc)
+        try:
+            _record(archive, step.stage, status="failed", error=str(failure))
+        except OSError:
+            pass  # a full disk may refuse even this; the rerun sees the stage unfinished all the same
+        raise failure from exc
+    seconds = round(time.perf_counter() - start, 3)
+    _record(archive, step.stage, status="complete", seconds=seconds, finished=archive_io.now_iso())
+    log.info("%s: done in %.1f s", step.stage, seconds)
+
+
+def run(scanset_path, archive, *, workflow: Workflow | None = None, stages=None, redo_from: str | None = None,
+        progress=None) -> Path:
     """Run a workflow (default: ``workflows/archive.yaml``) of a scan set into ``archive``.
 
-    Finished stages are skipped, unfinished ones resume from their finished
-    blocks. The archive is marked complete only when every stage of the
-    workflow has finished. ``stages`` limits the run to some of the
-    workflow's stages. Computes on the current dask scheduler (see
-    ``scheduler``).
+    Finished stages whose identity is unchanged are skipped, changed ones rerun with all that
+    reads them, unfinished ones resume from their finished blocks (``plan``). The archive is
+    marked complete only when every stage of the workflow has finished. ``stages`` limits the
+    run to some of the workflow's stages; ``redo_from`` reruns that stage and all later ones.
+    Computes on the current dask scheduler (see ``scheduler``).
 
     Raises
     ------
     PaintscanError
-        For a bad scan set, an archive of another scan set or of other
-        parameters, a locked archive, or an unknown stage name.
+        For a bad scan set or parameter, an archive of another scan set, a locked archive or an
+        unknown stage name: before anything is written. ``StageError`` (a subclass) when a
+        stage stops on its data, parameters, disk or memory.
+    InternalError
+        When a stage fails on a bug; the traceback is in the run log.
     """
-    workflow = workflow or load_workflow()
-    _check_workflow(workflow, f"workflow {workflow.name}")
+    workflow = checked(workflow or load_workflow(), f"workflow {workflow.name if workflow else DEFAULT_WORKFLOW}")
     selected = list(workflow.stages) if stages is None else list(stages)
     unknown = [s for s in selected if s not in workflow.stages]
     if unknown:
@@ -259,25 +403,27 @@ def run(scanset_path, archive, *, workflow: Workflow | None = None, stages=None,
     scanset = load_scanset(scanset_path)
     archive = Path(archive)
     with archive_io.locked(archive):
+        records = {}
+        if (archive / "zarr.json").is_file() and archive_io.read_attrs(archive).get("paintscan_format"):
+            records = archive_io.read_attrs(archive).get("paintscan_stages", {})
+        steps = plan(workflow, records, selected=selected, redo_from=redo_from)  # refuses before any write
         _prepare(scanset, archive)
-        archive_io.update_attrs(archive, workflow=workflow.name, paintscan_status=archive_io.STATUS_INCOMPLETE)
-        for stage in selected:
-            params = workflow.stages[stage]
-            record = archive_io.read_attrs(archive)["paintscan_stages"].get(stage, {})
-            if record:
-                _check_params_unchanged(stage, record, params)
-            if record.get("status") == "complete":
-                log.info("%s: finished earlier, skipped", stage)
-                continue
-            log.info("%s: running", stage)
-            _record(archive, stage, status="running", started=archive_io.now_iso(), params=params)
-            start = time.perf_counter()
-            STAGES[stage](scanset, archive, progress=progress, **params)
-            seconds = round(time.perf_counter() - start, 3)
-            _record(archive, stage, status="complete", seconds=seconds, finished=archive_io.now_iso())
-            log.info("%s: done in %.1f s", stage, seconds)
-        done = archive_io.read_attrs(archive)["paintscan_stages"]
-        if all(done.get(s, {}).get("status") == "complete" for s in workflow.stages):
-            archive_io.update_attrs(archive, paintscan_status=archive_io.STATUS_COMPLETE,
-                                    completed=archive_io.now_iso())
+        with run_log(archive):
+            trace.info("software %s", json.dumps(software_versions()))
+            trace.info("scan set %s, workflow %s", scanset.root.resolve(), workflow.name)
+            _describe(steps)
+            archive_io.update_attrs(archive, workflow=workflow.name, paintscan_status=archive_io.STATUS_INCOMPLETE)
+            stale = _stale_dependants(records, steps)
+            for name in stale:
+                log.info("%s: its inputs change in this run; marked stale (not in workflow %s)", name, workflow.name)
+                _record(archive, name, status="stale")
+            for step in steps:
+                if step.action == "skip":
+                    log.info("%s: finished earlier, skipped", step.stage)
+                    continue
+                _run_stage(step, scanset, archive, progress)
+            done = archive_io.read_attrs(archive)["paintscan_stages"]
+            if all(done.get(s, {}).get("status") == "complete" for s in workflow.stages):
+                archive_io.update_attrs(archive, paintscan_status=archive_io.STATUS_COMPLETE,
+                                        completed=archive_io.now_iso())
     return archive

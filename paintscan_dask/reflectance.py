@@ -28,8 +28,9 @@ import numpy as np
 
 from .conventions import CHANNELS, DEFAULT_INCIDENCE_DEG, WAVELENGTHS
 from .errors import PaintscanError
+from .parameters import Choice, Number, Numbers
 from .priors import Prior, as_prior
-from .wiener import (DEFAULT_METHOD, _float_dtype, check_method, check_noise, check_response_matrix,
+from .wiener import (DEFAULT_METHOD, METHODS, _float_dtype, check_method, check_noise, check_response_matrix,
                      estimate_reflectance)
 
 REFLECTANCE_DTYPE = np.float32
@@ -513,6 +514,11 @@ def rgb_preview(reflectance_array):
 
 
 # ----------------------------------------------------------------------------- stage
+
+PARAMETERS = {"method": Choice(*METHODS), "noise": Numbers(optional=True),
+              "noise_dof": Numbers(optional=True, scalar=True, infinite=True),
+              "min_shading": Number(minimum=0, below=1)}
+
 
 def reflectance_stage(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, noise=None,
                       noise_dof=None, min_shading: float = MIN_SHADING) -> None:

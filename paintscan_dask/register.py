@@ -40,6 +40,7 @@ from . import archive as archive_io
 from .conventions import affine_rotation_deg, compose_affines
 from .errors import RegistrationError
 from .instrument import light_vectors
+from .parameters import Choice, Integer, Number
 
 FULL_SCALE = 65535
 MODELS = ("rigid", "similarity", "affine")
@@ -458,6 +459,13 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None
     return {"affine": affine, "coarse": np.stack([r[1] for r in results]),
             "rotation_deg": np.array([affine_rotation_deg(a) for a in affine]),
             "residual_px": np.array([r[2] for r in results]), "tiles": np.array([r[3] for r in results])}
+
+
+PARAMETERS = {
+    "sift_size": Integer(minimum=64), "tile_px": Integer(minimum=SMALLEST_TILE_PX, optional=True),
+    "max_tiles_per_side": Integer(minimum=2), "model": Choice(*MODELS), "ratio": Number(above=0, below=1),
+    "dark": Number(minimum=0, below=1), "passes": Integer(minimum=1, maximum=10),
+}
 
 
 def register(scanset, archive, *, progress=None, sift_size: int = 1024, tile_px: int | None = None,

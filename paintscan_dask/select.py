@@ -53,8 +53,9 @@ from scipy import ndimage
 from . import archive as archive_io
 from .blockstore import store_blocks
 from .observations import is_stored, stored_with_halo
-from .warp import DEFAULT_KERNEL
+from .warp import DEFAULT_KERNEL, KERNELS
 from .errors import PaintscanError
+from .parameters import Choice, Integer, Number
 
 
 # ---- kernels ---------------------------------------------------------------------------
@@ -490,6 +491,12 @@ def central_block(cube, size):
     rows, cols = cube.shape[-2:]
     r0, c0 = max((rows - size) // 2, 0), max((cols - size) // 2, 0)
     return cube[..., r0:r0 + size, c0:c0 + size]
+
+
+PARAMETERS = {"method": Choice(*METHODS), "threshold": Number(above=0, optional=True),
+              "dark": Number(minimum=0, maximum=1), "halo": Number(minimum=0, optional=True),
+              "kernel": Choice(*KERNELS), "chunk": Integer(minimum=1, maximum=16384),
+              "noise_sample_px": Integer(minimum=16)}
 
 
 def select(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, threshold: float | None = None,

@@ -25,6 +25,7 @@ from scipy import ndimage
 from . import archive as archive_io
 from .blockstore import store_parts
 from .instrument import response_matrix, white_signal
+from .parameters import Choice, Integer
 
 FULL_SCALE = 65535
 KERNELS = {"linear": 1, "cubic": 3, "quintic": 5}
@@ -235,6 +236,9 @@ def aligned_cube(archive, *, kernel=DEFAULT_KERNEL, chunk=DEFAULT_CHUNK, dtype=D
 def saturated_cube(archive, *, kernel=DEFAULT_KERNEL, chunk=DEFAULT_CHUNK) -> da.Array:
     """The lazy bool cube (direction, lamp, y, x): the warp of that pixel touched a saturated scan pixel."""
     return _cube(archive, "saturated", kernel, chunk, "float32")
+
+
+PARAMETERS = {"kernel": Choice(*KERNELS), "chunk": Integer(minimum=1, maximum=16384), "dtype": Choice(*DTYPES)}
 
 
 def warp(scanset, archive, *, progress=None, kernel: str = DEFAULT_KERNEL, chunk: int = DEFAULT_CHUNK,

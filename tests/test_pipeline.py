@@ -48,11 +48,14 @@ def test_workflow_file_with_unknown_stage_is_refused(tmp_path):
         load_workflow("nonexistent")
 
 
-def test_changed_parameters_on_an_existing_archive_are_refused(tmp_path):
+def test_changed_parameters_of_a_finished_stage_rerun_it(tmp_path):
+    """The archive of chunk=64 rerun with chunk=32 equals the archive written with chunk=32 from the start."""
     root, _ = make_scanset(tmp_path / "scanset")
     archive = run(root, tmp_path / "a.zarr", workflow=load_workflow("ingest", overrides=["ingest.chunk=64"]))
-    with pytest.raises(ArchiveError, match="ran earlier with parameters"):
-        run(root, archive, workflow=load_workflow("ingest", overrides=["ingest.chunk=32"]))
+    run(root, archive, workflow=load_workflow("ingest", overrides=["ingest.chunk=32"]))
+    fresh = run(root, tmp_path / "b.zarr", workflow=load_workflow("ingest", overrides=["ingest.chunk=32"]))
+    assert xr.open_zarr(archive).raw.encoding["chunks"][-1] == 32
+    assert_same_archive(fresh, archive)
 
 
 @pytest.mark.parametrize("port", [-1, 65536, 80.5, True])

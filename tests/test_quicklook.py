@@ -93,7 +93,7 @@ def test_bin_1_is_bit_for_bit(tmp_path):
 
 @pytest.mark.parametrize("value", ["0", "-2", "1.5", "two", "true", "[2]"])
 def test_bad_bin_is_refused_when_the_workflow_loads(value):
-    with pytest.raises(PaintscanError, match="ingest bin .*: give a whole number of scan pixels >= 1"):
+    with pytest.raises(PaintscanError, match="stage ingest: parameter bin=.* is not allowed; give a whole number >= 1"):
         load_workflow("quicklook", overrides=[f"ingest.bin={value}"])
 
 
@@ -103,9 +103,9 @@ def test_bad_bin_is_one_line_and_touches_no_archive(tmp_path):
                                               "--set", "ingest.bin=0"), capture_output=True, text=True)
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [result.stderr.strip()]
-    assert "ingest bin 0" in result.stderr
+    assert "stage ingest: parameter bin=0 is not allowed" in result.stderr
     assert not (tmp_path / "a.zarr").exists()  # refused before the archive (and its parameters) exist
-    with pytest.raises(PaintscanError, match="ingest bin 0"):
+    with pytest.raises(PaintscanError, match="parameter bin=0"):
         run(root, tmp_path / "b.zarr", workflow=Workflow("mine", {"ingest": {"bin": 0}}))
     assert not (tmp_path / "b.zarr").exists()
 

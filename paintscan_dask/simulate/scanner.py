@@ -50,7 +50,7 @@ def spectral_responses():
     return np.concatenate([lamp[:, None] * sens for lamp in lamp_spectra()], axis=1).T
 
 
-def placement_poses(rng, directions_deg, *, size, pitch_mm, placement_deg, placement_mm, margin_px):
+def placement_poses(rng, directions_deg, *, shape, pitch_mm, placement_deg, placement_mm, margin_px):
     """True poses (canvas pixel -> scan pixel) of each direction, with random placement errors.
 
     The rotation error is uniform in +-placement_deg; the translation uniform in
@@ -61,7 +61,7 @@ def placement_poses(rng, directions_deg, *, size, pitch_mm, placement_deg, place
     theta_deg : ndarray (D,)
     poses : ndarray (D, 2, 3)
     """
-    centre = np.full(2, (size - 1) / 2.0)
+    centre = (np.array([shape[1], shape[0]], dtype=np.float64) - 1) / 2.0  # (c, r) of the bed's centre
     shift = min(placement_mm / pitch_mm, margin_px)
     theta = np.asarray(directions_deg, float) + rng.uniform(-placement_deg, placement_deg, len(directions_deg))
     shifts = rng.uniform(-shift, shift, (len(directions_deg), 2))
@@ -75,19 +75,19 @@ class Lamp:
     and y: dimmer toward the tube ends along x, a slight drift along y.
     """
 
-    def __init__(self, name, azimuth_deg, *, size, falloff_x, drift_y, incidence_deg=DEFAULT_INCIDENCE_DEG):
+    def __init__(self, name, azimuth_deg, *, shape, falloff_x, drift_y, incidence_deg=DEFAULT_INCIDENCE_DEG):
         self.name = name
         self.azimuth_deg = float(azimuth_deg)
         self.incidence_deg = float(incidence_deg)
         self.vector = light_vector(azimuth_deg, incidence_deg)
-        self.size = size
+        self.shape = tuple(shape)
         self.falloff_x, self.drift_y = falloff_x, drift_y
 
     def profile(self, r0, r1, c0, c1):
         """Relative irradiance on scan rows r0:r1, columns c0:c1 (max over the bed = 1)."""
-        half = (self.size - 1) / 2.0
-        u = (np.arange(c0, c1) - half) / half
-        v = (np.arange(r0, r1) - half) / half
+        half_r, half_c = ((n - 1) / 2.0 for n in self.shape)
+        u = (np.arange(c0, c1) - half_c) / half_c
+        v = (np.arange(r0, r1) - half_r) / half_r
         return ((1 - self.falloff_x * u**2)[None, :] * (1 + self.drift_y * v)[:, None]
                 / (1 + abs(self.drift_y)))
 

@@ -62,8 +62,9 @@ class Scene:
     ----------
     rng : numpy.random.Generator
         Source of every random choice (consumed in a fixed order).
-    size : int
-        Scan side N in pixels; the painting is ``0.62 N`` pixels wide.
+    shape : (int, int)
+        Rows and columns of the scans; the painting is a square ``0.62 min(shape)`` pixels wide,
+        centred on the bed.
     pitch_mm : float
         Pixel pitch of the scans (mm).
     paints : str
@@ -81,11 +82,12 @@ class Scene:
         Upper bound of the height anywhere (bounds the shadow ray march).
     """
 
-    def __init__(self, rng, *, size, pitch_mm, paints="colorchecker", n_strokes=150):
+    def __init__(self, rng, *, shape, pitch_mm, paints="colorchecker", n_strokes=150):
         self.pitch_mm = float(pitch_mm)
-        self.side_mm = PAINTING_FRACTION * size * pitch_mm
-        centre = (size - 1) / 2.0 * pitch_mm
-        self.origin_mm = np.array([centre - self.side_mm / 2.0] * 2)
+        rows, cols = shape
+        self.side_mm = PAINTING_FRACTION * min(rows, cols) * pitch_mm
+        centre_xy = (np.array([cols, rows], dtype=np.float64) - 1) / 2.0 * pitch_mm
+        self.origin_mm = centre_xy - self.side_mm / 2.0
         self._palette(rng, paints)
         n_paint = len(self.palette)
 

@@ -27,22 +27,25 @@ from .scanner import WHITE_REFLECTANCE, Lamp, Scanner, placement_poses, spectral
 from .scene import PAINTING_FRACTION, Scene
 
 DIRECTIONS_DEG = (0, 45, 90, 135, 180, 225, 270, 315)
-REFERENCE_DIRECTION = 0
+MIN_SIDE_PX = 128
+MAX_DIRECTIONS = 99
+"""Directions are noise-stream keys 0..98, beside LID_STREAM and WHITE_STREAM."""
 LAMP_NAMES = ("white", "blue")
 GEOMETRIES = {"same": (0.0, 0.0), "opposite": (0.0, 180.0)}
 """Lamp azimuths (white, blue) in the scanner, degrees."""
 
 LID_NOISE = 0.004
 LID_STREAM, WHITE_STREAM = 100, 200
-"""Noise-stream keys beside the direction indices 0..7."""
+"""Noise-stream keys beside the direction indices."""
 WORKERS = min(4, os.cpu_count() or 1)
 N_LASER, N_SPECTRO = 21, 20
 LASER_NOISE_UM, SPECTRO_NOISE = 0.2, 0.003
 SPECTRO_RADIUS_MM = 0.6
 
 
-def simulate_scanset(out_dir, *, size: int, seed: int, geometry: str = "same", placement_deg: float = 3.0,
+def simulate_scanset(out_dir, *, size, seed: int, geometry: str = "same", placement_deg: float = 3.0,
                      placement_mm: float = 2.0, dpi: float = 600.0, paints: str = "colorchecker",
+                     directions_deg=DIRECTIONS_DEG, reference_direction: float | None = None,
                      tile: int = 512, progress=None) -> pathlib.Path:
     """Simulate a six-band scan set of a procedural painting, with ground truth.
 
@@ -50,8 +53,9 @@ def simulate_scanset(out_dir, *, size: int, seed: int, geometry: str = "same", p
     ----------
     out_dir : path
         Folder to create (or fill); it receives ``scanset.yaml`` and the files it names.
-    size : int
-        N: every scan is N x N pixels (N >= 128).
+    size : int or (int, int)
+        N for scans of N x N pixels, or (rows, columns); each side at least ``MIN_SIDE_PX``.
+        The painting is a square of 0.62 times the shorter side, centred on the bed.
     seed : int
         Seed of every random choice (placement, painting, noise).
     geometry : {"same", "opposite"}
@@ -63,6 +67,10 @@ def simulate_scanset(out_dir, *, size: int, seed: int, geometry: str = "same", p
         Scan resolution; the pixel pitch is 25.4 / dpi mm.
     paints : str
         Measured reflectance set of the paints (``spectra.REFLECTANCE_SETS``).
+    directions_deg : sequence of float
+        Nominal rotations of the painting, at least 3 different ones (any angles).
+    reference_direction : float, optional
+        The direction whose scan frame is the painting frame; default the first.
     tile : int
         TIFF tile and Zarr chunk side (a multiple of 16).
     progress : callable, optional
@@ -76,14 +84,22 @@ def simulate_scanset(out_dir, *, size: int, seed: int, geometry: str = "same", p
     """
     if geometry not in GEOMETRIES:
         raise PaintscanError(f"unknown geometry {geometry!r}; choose one of: {', '.join(GEOMETRIES)}")
-    if size < 128:
-        raise PaintscanError(f"size {size} is too small; use at least 128 px")
+    shape = _shape(size)
+    if min(shape) < MIN_SIDE_PX:
+        raise PaintscanError(f"size {size} is too small; use at least {MIN_SIDE_PX} px a side")
+    directions = tuple(float(d) for d in directions_deg)
+    if len(set(directions)) != len(directions) or len(directions) < 3 or len(directions) > MAX_DIRECTIONS:
+        raise PaintscanError(f"directions {list(directions_deg)}: give 3 to {MAX_DIRECTIONS} different angles")
+    reference = directions[0] if reference_direction is None else float(reference_direction)
+    if reference not in directions:
+        raise PaintscanError(f"reference direction {reference_direction} is not one of {list(directions_deg)}")
     if tile < 16 or tile % 16:
         raise PaintscanError(f"tile {tile} must be a positive multiple of 16")
     if not dpi > 0 or placement_deg < 0 or placement_mm < 0:
         raise PaintscanError("dpi must be positive, placement_deg and placement_mm not negative")
-    sim = _Simulation(size=size, seed=seed, geometry=geometry, placement_deg=placement_deg,
-                      placement_mm=placement_mm, dpi=dpi, paints=paints, tile=tile)
+    sim = _Simulation(shape=shape, seed=seed, geometry=geometry, placement_deg=placement_deg,
+                      placement_mm=placement_mm, dpi=dpi, paints=paints, directions=directions,
+                      reference=reference, tile=tile)
     out = pathlib.Path(out_dir)
     for sub in ("scans", "white", "calibration", "measurements"):
         (out / sub).mkdir(parents=True, exist_ok=True)
@@ -94,24 +110,45 @@ def simulate_scanset(out_dir, *, size: int, seed: int, geometry: str = "same", p
     return out
 
 
+def _shape(size) -> tuple[int, int]:
+    """(rows, cols) of ``size``: an int N (N x N) or a pair."""
+    if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
+        return int(size), int(size)
+    try:
+        rows, cols = (int(n) for n in size)
+    except (TypeError, ValueError):
+        raise PaintscanError(f"size {size!r}: give N or (rows, columns)") from None
+    return rows, cols
+
+
+def _direction_name(direction: float):
+    """A direction as the scan-set template's ``{direction:03d}`` expects it (whole degrees as int)."""
+    return int(direction) if float(direction).is_integer() else direction
+
+
 class _Simulation:
     """The simulated scene, scanner and poses, and the writing of every file."""
 
-    def __init__(self, *, size, seed, geometry, placement_deg, placement_mm, dpi, paints, tile):
-        self.size, self.seed, self.geometry, self.dpi, self.tile = size, seed, geometry, dpi, tile
+    def __init__(self, *, shape, seed, geometry, placement_deg, placement_mm, dpi, paints, directions, reference,
+                 tile):
+        self.shape, self.seed, self.geometry, self.dpi, self.tile = shape, seed, geometry, dpi, tile
+        self.directions, self.reference = directions, reference
         self.pitch = 25.4 / dpi
         self.rng = np.random.default_rng(seed)
         # the painting's half-diagonal at 45 degrees, plus a rotation error, must fit on the bed
-        margin = size / 2 - PAINTING_FRACTION * size / 2 * np.sqrt(2) - 2
-        self.theta, self.poses = placement_poses(self.rng, DIRECTIONS_DEG, size=size, pitch_mm=self.pitch,
+        side = min(shape)
+        margin = side / 2 - PAINTING_FRACTION * side / 2 * np.sqrt(2) - 2
+        self.theta, self.poses = placement_poses(self.rng, directions, shape=shape, pitch_mm=self.pitch,
                                                  placement_deg=placement_deg, placement_mm=placement_mm,
                                                  margin_px=max(margin, 0.0))
         self.placement = {"placement_deg": placement_deg, "placement_mm": placement_mm}
-        self.scene = Scene(self.rng, size=size, pitch_mm=self.pitch, paints=paints)
-        lamps = [Lamp(name, az, size=size, falloff_x=fx, drift_y=dy)
+        self.scene = Scene(self.rng, shape=shape, pitch_mm=self.pitch, paints=paints)
+        lamps = [Lamp(name, az, shape=shape, falloff_x=fx, drift_y=dy)
                  for name, az, fx, dy in zip(LAMP_NAMES, GEOMETRIES[geometry], (0.18, 0.22), (0.02, -0.03))]
         self.scanner = Scanner(lamps, self.scene.palette, pitch_mm=self.pitch)
-        self.ref = DIRECTIONS_DEG.index(REFERENCE_DIRECTION)
+        self.ref = directions.index(reference)
+        whole = all(float(d).is_integer() for d in directions)
+        self.scan_template = "scans/d{direction:03d}_{lamp}.tif" if whole else "scans/d{direction}_{lamp}.tif"
         to_ref_canvas = invert_affine(self.poses[self.ref])
         self.truth_affine = np.stack([compose_affines(p, to_ref_canvas) for p in self.poses])
         self.rotation = self.theta - self.theta[self.ref]
@@ -136,10 +173,10 @@ class _Simulation:
         doc = {
             "painting": f"sim-seed{self.seed}",
             "dpi": float(self.dpi),
-            "directions_deg": list(DIRECTIONS_DEG),
-            "reference_direction": REFERENCE_DIRECTION,
+            "directions_deg": [_direction_name(d) for d in self.directions],
+            "reference_direction": _direction_name(self.reference),
             "lamps": lamps,
-            "scans": "scans/d{direction:03d}_{lamp}.tif",
+            "scans": self.scan_template,
             "white": "white/{lamp}.tif",
             "white_reflectance": WHITE_REFLECTANCE,
             "responses": "calibration/responses.csv",
@@ -200,8 +237,8 @@ class _Simulation:
 
     # ---- rendering --------------------------------------------------------------------
     def _tiles(self):
-        t, n = self.tile, self.size
-        return [(r0, min(r0 + t, n), c0, min(c0 + t, n)) for r0 in range(0, n, t) for c0 in range(0, n, t)]
+        t, (rows, cols) = self.tile, self.shape
+        return [(r0, min(r0 + t, rows), c0, min(c0 + t, cols)) for r0 in range(0, rows, t) for c0 in range(0, cols, t)]
 
     def _rng(self, *key):
         """The noise generator of one tile of one file: any tile can be rendered alone, in any order."""
@@ -237,7 +274,7 @@ class _Simulation:
         """Render every scan, the white scans and the truth; report progress per tile."""
         tiles = self._tiles()
         n_lamps = len(self.scanner.lamps)
-        total = (len(DIRECTIONS_DEG) + 1) * n_lamps * len(tiles)
+        total = (len(self.directions) + 1) * n_lamps * len(tiles)
         truth = self._truth_template(out / "truth.zarr")
         done = [0]
         lock = threading.Lock()
@@ -249,8 +286,9 @@ class _Simulation:
                     progress(done[0], total)
 
         def direction(j):
-            paths = [out / f"scans/d{DIRECTIONS_DEG[j]:03d}_{lamp.name}.tif" for lamp in self.scanner.lamps]
-            with _TiffSinks(paths, self.size, self.tile, self.dpi) as sinks:
+            name = _direction_name(self.directions[j])
+            paths = [out / self.scan_template.format(direction=name, lamp=lamp.name) for lamp in self.scanner.lamps]
+            with _TiffSinks(paths, self.shape, self.tile, self.dpi) as sinks:
                 for r0, r1, c0, c1 in tiles:
                     images, masks, height, normal, paint = self.render_tile(j, r0, r1, c0, c1)
                     sinks.put(images)
@@ -265,7 +303,7 @@ class _Simulation:
 
         def white():
             paths = [out / f"white/{lamp.name}.tif" for lamp in self.scanner.lamps]
-            with _TiffSinks(paths, self.size, self.tile, self.dpi) as sinks:
+            with _TiffSinks(paths, self.shape, self.tile, self.dpi) as sinks:
                 for r0, r1, c0, c1 in tiles:
                     sinks.put([self.scanner.expose(self.scanner.white(k, lamp.profile(r0, r1, c0, c1)),
                                                    self._rng(WHITE_STREAM, k, r0, c0))
@@ -273,7 +311,7 @@ class _Simulation:
                     advance(n_lamps)
 
         with ThreadPoolExecutor(max_workers=WORKERS) as pool:
-            jobs = [pool.submit(direction, j) for j in range(len(DIRECTIONS_DEG))] + [pool.submit(white)]
+            jobs = [pool.submit(direction, j) for j in range(len(self.directions))] + [pool.submit(white)]
             for job in jobs:
                 job.result()
         _finish_truth(out / "truth.zarr")
@@ -284,13 +322,13 @@ class _Simulation:
         import xarray as xr
         import zarr
 
-        n, t = self.size, self.tile
-        n_dir, n_lamp = len(DIRECTIONS_DEG), len(LAMP_NAMES)
+        (rows, cols), t = self.shape, self.tile
+        n_dir, n_lamp = len(self.directions), len(LAMP_NAMES)
         coords = {
-            "y": ("y", np.arange(n) * self.pitch, {"units": "mm", "long_name": "painting-frame y (row * pitch)"}),
-            "x": ("x", np.arange(n) * self.pitch, {"units": "mm", "long_name": "painting-frame x (column * pitch)"}),
-            "direction": ("direction", np.array(DIRECTIONS_DEG, float), {"units": "degree",
-                                                                         "long_name": "nominal rotation"}),
+            "y": ("y", np.arange(rows) * self.pitch, {"units": "mm", "long_name": "painting-frame y (row * pitch)"}),
+            "x": ("x", np.arange(cols) * self.pitch, {"units": "mm", "long_name": "painting-frame x (column * pitch)"}),
+            "direction": ("direction", np.array(self.directions, float), {"units": "degree",
+                                                                          "long_name": "nominal rotation"}),
             "lamp": ("lamp", _strings(LAMP_NAMES), {"long_name": "lamp"}),
             "component": ("component", _strings(COMPONENTS), {"long_name": "normal component"}),
             "wavelength": ("wavelength", WAVELENGTHS, {"units": "nm", "long_name": "wavelength"}),
@@ -302,15 +340,16 @@ class _Simulation:
         }
 
         tiled = {  # name: dims, shape, chunk, dtype, attrs; written tile by tile later
-            "height": (("y", "x"), (n, n), (t, t), np.float32, {"units": "um", "long_name": "surface height"}),
-            "normal": (("component", "y", "x"), (3, n, n), (3, t, t), np.float32,
+            "height": (("y", "x"), (rows, cols), (t, t), np.float32, {"units": "um", "long_name": "surface height"}),
+            "normal": (("component", "y", "x"), (3, rows, cols), (3, t, t), np.float32,
                        {"units": "1", "long_name": "unit surface normal"}),
-            "paint": (("y", "x"), (n, n), (t, t), np.uint16, {"units": "1", "long_name": "index of the topmost paint"}),
+            "paint": (("y", "x"), (rows, cols), (t, t), np.uint16,
+                      {"units": "1", "long_name": "index of the topmost paint"}),
         }
         for name, text in (("shadow", "cast or attached shadow, scanner frame of each scan"),
                            ("highlight", "specular above 5 % of diffuse, scanner frame of each scan"),
                            ("saturated", "a channel at 65535, scanner frame of each scan")):
-            tiled[name] = (("direction", "lamp", "row", "col"), (n_dir, n_lamp, n, n), (1, 1, t, t), bool,
+            tiled[name] = (("direction", "lamp", "row", "col"), (n_dir, n_lamp, rows, cols), (1, 1, t, t), bool,
                            {"units": "1", "long_name": text})
         # one dask chunk per template: it is never computed, so its graph stays one task at any size
         data = {name: (dims, da.zeros(shape, chunks=-1, dtype=dtype), attrs)
@@ -327,7 +366,7 @@ class _Simulation:
         })
         ds = xr.Dataset({k: xr.Variable(*v) for k, v in data.items()}, coords=coords)
         ds.attrs.update({"seed": self.seed, "geometry": self.geometry, "dpi": self.dpi, "pixel_pitch_mm": self.pitch,
-                         "reference_direction": REFERENCE_DIRECTION, "complete": False, **self.placement,
+                         "reference_direction": self.reference, "complete": False, **self.placement,
                          "pose_rotation_deg": self.theta.tolist()})
         encoding = {name: {"chunks": spec[2]} for name, spec in tiled.items()}
         ds.to_zarr(path, mode="w", compute=False, zarr_format=3, consolidated=False, encoding=encoding)
@@ -348,8 +387,8 @@ def _finish_truth(path):
 class _TiffSinks:
     """One tiled RGB TIFF writer thread per path, fed tile by tile through bounded queues."""
 
-    def __init__(self, paths, size, tile, dpi):
-        self.size, self.tile = size, tile
+    def __init__(self, paths, shape, tile, dpi):
+        self.shape, self.tile = shape, tile
         self.queues = [queue.Queue(maxsize=4) for _ in paths]
         self.errors = []
         self.threads = [threading.Thread(target=self._write, args=(p, q, dpi), daemon=True)
@@ -375,9 +414,9 @@ class _TiffSinks:
                 yield item
 
         try:
-            big = self.size * self.size * 6 > 2**31
+            big = self.shape[0] * self.shape[1] * 6 > 2**31
             with tifffile.TiffWriter(path, bigtiff=big) as tif:
-                tif.write(tiles(), shape=(self.size, self.size, 3), dtype=np.uint16, tile=(self.tile, self.tile),
+                tif.write(tiles(), shape=(*self.shape, 3), dtype=np.uint16, tile=(self.tile, self.tile),
                           photometric="rgb", planarconfig="contig", compression=None,
                           resolution=(dpi, dpi), resolutionunit="INCH", metadata=None)
         except BaseException as exc:  # reported to the renderer by put() and __exit__
