@@ -54,12 +54,12 @@ def halo_blocks(sizes, *, depth: int, multiple: int = 1) -> tuple[int, ...]:
 
     Every block is at least ``depth`` px wide (or the axis is one block) and, but for the last,
     a multiple of ``multiple`` px (the cell of a coarse grid). Blocks that already are stay as
-    they are, narrow ones merged (``merge_small_blocks``); otherwise the axis is cut afresh
-    every ``multiple`` -rounded first block.
+    they are, narrow ones merged (``merge_small_blocks``); otherwise the axis is cut afresh into
+    blocks of the largest one, rounded up to that multiple.
     """
     sizes = tuple(int(s) for s in sizes)
     if len(sizes) > 1 and any(s % multiple for s in sizes[:-1]):
-        sizes = regular(sum(sizes), multiple * math.ceil(sizes[0] / multiple))
+        sizes = regular(sum(sizes), multiple * math.ceil(max(sizes) / multiple))
     return merge_small_blocks(sizes, max(int(depth), 1))
 
 

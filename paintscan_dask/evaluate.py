@@ -14,6 +14,7 @@ import numpy as np
 import xarray as xr
 from scipy import ndimage
 
+from .chunking import with_halo_blocks
 from .normals import angle_between_deg
 from .spectro import spectro_point_errors
 
@@ -40,7 +41,13 @@ def truth_on_grid(truth: xr.Dataset, factor: int) -> xr.Dataset:
 
 def painting_mask(truth: xr.Dataset, *, edge_px: int) -> da.Array:
     """(y, x) bool: the painting, ``edge_px`` away from its edge (the scored area)."""
-    inside = truth.paint.data != LID_PAINT
+    return interior(da.asarray(truth.paint.data) != LID_PAINT, edge_px=edge_px)
+
+
+def interior(inside: da.Array, *, edge_px: int) -> da.Array:
+    """(y, x) bool: the pixels of ``inside`` at least ``edge_px`` (square distance) from its outside and the
+    image border; chunk by chunk, with a halo of ``edge_px`` (``chunking.halo_blocks``)."""
+    inside = with_halo_blocks(inside, {0: edge_px, 1: edge_px})
     return da.map_overlap(lambda block: ndimage.binary_erosion(block, iterations=edge_px, border_value=0),
                           inside, depth=edge_px, boundary=False, dtype=bool)
 

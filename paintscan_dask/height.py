@@ -391,7 +391,7 @@ def pinned_window(p, q, target_coarse, *, pitch_mm: float, coarse_factor: int, s
     Returns
     -------
     ndarray (rows, cols) float64
-        ``g (z_w - upsample(z_cw)) + upsample(target)``: see the module notes.
+        ``g fine + upsample(target)``, ``fine = fine_part(z_w, z_cw)``: see the module notes.
     """
     f = int(coarse_factor)
     z = robust_poisson(p, q, pitch_mm=pitch_mm, scale_um=scale_um, iterations=iterations, weight_floor=weight_floor)
@@ -399,7 +399,19 @@ def pinned_window(p, q, target_coarse, *, pitch_mm: float, coarse_factor: int, s
     target_coarse = np.asarray(target_coarse, dtype=np.float64)
     if target_coarse.shape != z_cw.shape:
         raise ValueError(f"coarse target {target_coarse.shape} does not cover the window's cells {z_cw.shape}")
-    return gain * (z - upsample(z_cw, f, z.shape)) + upsample(target_coarse, f, z.shape)
+    return gain * fine_part(z, z_cw, f) + upsample(target_coarse, f, z.shape)
+
+
+def fine_part(z, z_coarse, factor: int) -> np.ndarray:
+    """What ``z`` holds beyond its coarse solve: ``z - upsample(z_coarse)``, less its mean.
+
+    The coarse solve has mean 0 over its cells, ``z`` over its pixels; where the grid's last cell
+    is partial (a side not a multiple of the factor) the two means differ, by an amount that
+    depends on the window. Setting the fine part's own mean to 0 leaves every window's level to
+    the coarse target alone, so tiles with and without a partial cell agree.
+    """
+    fine = z - upsample(z_coarse, factor, z.shape)
+    return fine - fine.mean()
 
 
 def laser_cutoff_mm(points_mm, *, cutoff_factor: float = 2.0) -> float:
@@ -592,7 +604,7 @@ def height_global(p, q, *, pitch_mm: float, laser=None, coarse_factor: int | Non
                                    smoothing=smoothing, fine_heights_at=lambda rc: _bilinear(z, rc),
                                    relief_gain=relief_gain)
     if target is not z_c:
-        z = fusion["relief_gain"] * (z - upsample(z_c, f, z.shape)) + upsample(target, f, z.shape)
+        z = fusion["relief_gain"] * fine_part(z, z_c, f) + upsample(target, f, z.shape)
     return z, {"coarse_factor": f, **fusion, "robust_scale_um": scale_um}
 
 
@@ -753,20 +765,29 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
         scale_um = sample_residual_scale(p, q, pitch_mm=pitch_mm)
     robust = {"scale_um": scale_um, "iterations": int(robust_iterations), "weight_floor": float(weight_floor)}
 
-    def height_at(pw, qw, tw, r, c):
+    def heights_in(pw, qw, tw, rc):
         zw = pinned_window(pw, qw, tw, pitch_mm=pitch_mm, coarse_factor=f, **robust)
-        return _bilinear(zw, np.array([[r, c]]))[0]
+        return _bilinear(zw, np.asarray(rc, dtype=np.float64))
 
     def heights_at(rc):
+        """The tiled solution at points (row, col): one pinned window around each point, shared by the
+        points whose windows are the same (near the edges of a small painting, all of them)."""
         half = max(256, 2 * depth)
-        points = []
-        for r, c in rc:  # one pinned window around each point, all computed together
+        windows = {}
+        for i, (r, c) in enumerate(rc):
             r0 = max(0, int((r - half) // f) * f)
             c0 = max(0, int((c - half) // f) * f)
-            r1, c1 = min(p.shape[0], r0 + 2 * half), min(p.shape[1], c0 + 2 * half)
+            key = (r0, min(p.shape[0], r0 + 2 * half), c0, min(p.shape[1], c0 + 2 * half))
+            windows.setdefault(key, []).append(i)
+        jobs = []
+        for (r0, r1, c0, c1), members in windows.items():
             tw = z_c[r0 // f:-(-r1 // f), c0 // f:-(-c1 // f)]
-            points.append(dask.delayed(height_at)(p[r0:r1, c0:c1], q[r0:r1, c0:c1], tw, r - r0, c - c0))
-        return np.array(dask.compute(*points), dtype=np.float64)
+            local = [(rc[i][0] - r0, rc[i][1] - c0) for i in members]
+            jobs.append(dask.delayed(heights_in)(p[r0:r1, c0:c1], q[r0:r1, c0:c1], tw, local))
+        out = np.empty(len(rc), dtype=np.float64)
+        for members, values in zip(windows.values(), dask.compute(*jobs)):
+            out[members] = values
+        return out
 
     target, fusion = coarse_target(z_c, laser, pitch_mm=pitch_mm, coarse_factor=f, fine_shape=p.shape,
                                    fusion=laser_fusion, cutoff_mm=cutoff_mm, cutoff_factor=cutoff_factor,

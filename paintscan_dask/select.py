@@ -54,6 +54,7 @@ from . import archive as archive_io
 from .blockstore import store_blocks
 from .observations import is_stored, stored_with_halo
 from .warp import DEFAULT_KERNEL, KERNELS
+from .chunking import with_halo_blocks
 from .errors import PaintscanError
 from .parameters import Choice, Integer, Number
 
@@ -457,6 +458,8 @@ def valid_cube(aligned, light, saturated=None, *, method=DEFAULT_METHOD, **param
                              chunks=aligned.chunks[:2] + aligned.chunks[3:])
     saturated = saturated.rechunk(aligned.chunks[:2] + aligned.chunks[3:])
     depth = halo_px(method, params)
+    aligned = with_halo_blocks(aligned, {3: depth, 4: depth})
+    saturated = saturated.rechunk(aligned.chunks[:2] + aligned.chunks[3:])
     a = da.overlap.overlap(aligned, depth={3: depth, 4: depth}, boundary="none")
     s = da.overlap.overlap(saturated, depth={2: depth, 3: depth}, boundary="none")
     return valid_of_haloed(a, s, light, depth, method=method, **params)

@@ -239,8 +239,10 @@ def test_height_from_normals_and_parameter_checks():
     assert height_error_um(got, z, remove_mean=True)["rms"] < 0.5
     with pytest.raises(ValueError, match="either"):
         height_dask(normal, gradients=(p, q), pitch_mm=PITCH)
-    with pytest.raises(ValueError, match="multiple"):
-        height_dask(normal, pitch_mm=PITCH, overlap=30, coarse_factor=4)
+    _, info = height_dask(normal, pitch_mm=PITCH, overlap=30, coarse_factor=4, return_info=True)
+    assert info["overlap"] == 32  # rounded up to an even number of coarse cells
+    with pytest.raises(ValueError, match="negative"):
+        height_dask(normal, pitch_mm=PITCH, overlap=-2, coarse_factor=4)
     with pytest.raises(ValueError, match="laser_fusion"):
         height_dask(normal, pitch_mm=PITCH, laser_fusion="fft")
     assert block_mean(np.arange(12.0).reshape(3, 4), 2).shape == (2, 2)
