@@ -22,6 +22,7 @@ import xarray as xr
 
 from . import archive as archive_io
 from .blockstore import store_blocks
+from .chunking import regular
 from .conventions import CHANNELS, WAVELENGTHS, pixel_centres_mm
 from .errors import PaintscanError
 from .parameters import Integer
@@ -45,10 +46,6 @@ the observations (9 % at full resolution, where a highlight is its own few pixel
 the painting without a normal; more than 1/4 flagged 7-8 %, gave normals on 97-98 % and the lowest
 normal and reflectance errors; more than 1/2 kept highlights (reflectance RMSE 0.054-0.066 against
 0.032-0.041). See docs/workflows.md."""
-
-
-def _split(length: int, step: int) -> tuple[int, ...]:
-    return tuple(min(step, length - start) for start in range(0, length, step))
 
 
 def check_bin(factor) -> int:
@@ -181,7 +178,7 @@ def scan_cube(infos, leading_shape, chunk: int, bin: int = 1) -> da.Array:
     factor = check_bin(bin)
     infos = np.asarray(infos, dtype=object).reshape(leading_shape)
     rows, cols = (binned_length(n, factor) for n in infos.flat[0].shape)
-    chunks = tuple((1,) * n for n in leading_shape) + ((3,), _split(rows, chunk), _split(cols, TASK_CHUNKS * chunk))
+    chunks = tuple((1,) * n for n in leading_shape) + ((3,), regular(rows, chunk), regular(cols, TASK_CHUNKS * chunk))
 
     def read_block(block_info=None):
         location = block_info[None]["array-location"]

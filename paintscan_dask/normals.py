@@ -432,6 +432,7 @@ def normals_stage(scanset, archive, *, progress=None, albedo_model: str = "per_l
 
     from . import archive as archive_io
     from .blockstore import store_parts
+    from .chunking import stored_chunks
     from .conventions import COMPONENTS
     from .observations import observations
 
@@ -448,7 +449,8 @@ def normals_stage(scanset, archive, *, progress=None, albedo_model: str = "per_l
         },
         coords={"component": ("component", np.array(COMPONENTS, dtype=object), {"long_name": "vector component"})},
     )
-    archive_io.declare(archive, template, {"normal": normal.chunksize, "albedo": albedo.chunksize})
+    archive_io.declare(archive, template, {"normal": stored_chunks(normal.chunks),
+                                           "albedo": stored_chunks(albedo.chunks)})
     store_parts(da.concatenate([normal, albedo[None]], axis=0).rechunk({0: 4}), archive,
                 {"normal": slice(0, 3), "albedo": 3},
                 progress=progress)

@@ -14,6 +14,7 @@ import numpy as np
 import zarr
 
 from .blockstore import PROGRESS_GROUP
+from .chunking import halo_blocks
 from .errors import ArchiveError
 from .instrument import response_matrix
 
@@ -68,7 +69,8 @@ def observations(archive, *, chunk: int | None = None) -> Observations:
 
 
 def stored_with_halo(archive, name: str, depth: int) -> da.Array:
-    """A finished variable whose blocks are its Zarr chunks plus ``depth`` px of the neighbours.
+    """A finished variable whose blocks are its Zarr chunks (``chunking.halo_blocks``: none narrower
+    than ``depth``) plus ``depth`` px of the neighbours.
 
     Like ``da.overlap.overlap(stored(...), depth on the last two axes, boundary="none")``, so
     ``da.overlap.trim_internal`` undoes it, but every block reads its own window straight from
@@ -80,11 +82,12 @@ def stored_with_halo(archive, name: str, depth: int) -> da.Array:
     group = zarr.open_group(archive, mode="r", use_consolidated=False)
     array = stored(group, name)
     spatial = array.ndim - 2
-    chunks = list(array.chunks)
-    for axis in (spatial, spatial + 1):
-        n = len(chunks[axis])
-        chunks[axis] = tuple(c + depth * ((i > 0) + (i < n - 1)) for i, c in enumerate(chunks[axis]))
-    edges = [np.cumsum((0,) + array.chunks[axis]) for axis in (spatial, spatial + 1)]
+    blocks = [halo_blocks(array.chunks[axis], depth=depth) for axis in (spatial, spatial + 1)]
+    chunks = list(array.chunks[:spatial])
+    for sizes in blocks:
+        n = len(sizes)
+        chunks.append(tuple(c + depth * ((i > 0) + (i < n - 1)) for i, c in enumerate(sizes)))
+    edges = [np.cumsum((0,) + sizes) for sizes in blocks]
 
     def read(block_info=None):
         location = block_info[None]["chunk-location"]

@@ -18,6 +18,7 @@ that looks finished. Failures are sorted into the user's (``StageError``, exit 2
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import hashlib
 import json
@@ -67,6 +68,10 @@ STAGES = {
 """Every stage by name, in the order of the method; a workflow picks and orders them."""
 
 DEFAULT_WORKFLOW = "archive"
+STALE = "stale"
+"""Record status of a finished stage that a stage it reads has rerun since: it reruns from scratch."""
+RESETTING = "resetting"
+"""Record status while a stage's old outputs are deleted, before it runs afresh."""
 
 
 @dataclass(frozen=True)
@@ -289,6 +294,8 @@ def plan(workflow: Workflow, records: dict, *, selected=None, redo_from: str | N
             step = Step(name, params, ident, inputs, "rerun", f"--from {redo_from}")
         elif not record:
             step = Step(name, params, ident, inputs, "run")
+        elif record.get("status") in (STALE, RESETTING):
+            step = Step(name, params, ident, inputs, "rerun", "a stage it reads was rerun since it ran")
         elif record.get("identity") == ident:
             step = Step(name, params, ident, inputs, "skip" if record.get("status") == "complete" else "resume")
         else:
@@ -309,19 +316,13 @@ def _why_changed(record: dict, params: dict, inputs: dict) -> str:
     return "recorded by another version of paintscan"
 
 
-def _stale_dependants(records: dict, steps: list[Step]) -> list[str]:
-    """Finished stages outside this run whose inputs it changes: they no longer match the archive."""
-    changed = {step.stage for step in steps if step.action in ("run", "rerun")}
-    planned = {step.stage for step in steps}
-    stale = []
-    for name in STAGES:  # in the method's order, so that staleness passes down the chain
-        record = records.get(name, {})
-        if name in planned or record.get("status") != "complete":
-            continue
-        if changed & set(record.get("inputs", {})):
-            stale.append(name)
-            changed.add(name)
-    return stale
+def dependants(stage: str, records: dict) -> list[str]:
+    """The recorded stages that read ``stage``'s outputs, directly or through others, in the method's order."""
+    found = {stage}
+    for name in STAGES:
+        if name not in found and found & set(records.get(name, {}).get("inputs", {})):
+            found.add(name)
+    return [name for name in STAGES if name in found and name != stage]
 
 
 def _describe(steps: list[Step]) -> None:
@@ -351,7 +352,17 @@ def _failure(stage: str, exc: BaseException, archive: Path) -> Exception:
 
 def _run_stage(step: Step, scanset: ScanSet, archive: Path, progress) -> None:
     stage = STAGES[step.stage]
-    if step.action in ("run", "rerun"):  # before the record: killed in between, the rerun deletes again
+    if step.action in ("run", "rerun"):
+        # in this order, so that a kill between any two writes leaves a state the next run reads right:
+        # the stages that read this one's outputs are stale, then this one is being reset, then its
+        # old outputs are deleted
+        records = archive_io.read_attrs(archive).get("paintscan_stages", {})
+        for name in dependants(step.stage, records):
+            if records[name].get("status") != STALE:
+                log.info("%s: reads what %s writes; marked stale until it reruns", name, step.stage)
+                _record(archive, name, status=STALE)
+        _record(archive, step.stage, status=RESETTING, params=step.params, identity=step.identity,
+                inputs=step.inputs)
         archive_io.forget(archive, stage.outputs)
     log.info("%s: %s", step.stage, "resuming" if step.action == "resume" else "running")
     _record(archive, step.stage, status="running", started=archive_io.now_iso(), params=step.params,
@@ -413,14 +424,14 @@ def run(scanset_path, archive, *, workflow: Workflow | None = None, stages=None,
             trace.info("scan set %s, workflow %s", scanset.root.resolve(), workflow.name)
             _describe(steps)
             archive_io.update_attrs(archive, workflow=workflow.name, paintscan_status=archive_io.STATUS_INCOMPLETE)
-            stale = _stale_dependants(records, steps)
-            for name in stale:
-                log.info("%s: its inputs change in this run; marked stale (not in workflow %s)", name, workflow.name)
-                _record(archive, name, status="stale")
             for step in steps:
                 if step.action == "skip":
-                    log.info("%s: finished earlier, skipped", step.stage)
-                    continue
+                    now = archive_io.read_attrs(archive)["paintscan_stages"].get(step.stage, {})
+                    if now.get("status") == "complete":
+                        log.info("%s: finished earlier, skipped", step.stage)
+                        continue
+                    step = dataclasses.replace(step, action="rerun", reason="a stage it reads was rerun")
+                    log.info("%s: %s; rerunning it", step.stage, step.reason)
                 _run_stage(step, scanset, archive, progress)
             done = archive_io.read_attrs(archive)["paintscan_stages"]
             if all(done.get(s, {}).get("status") == "complete" for s in workflow.stages):

@@ -26,6 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .chunking import stored_chunks
 from .conventions import CHANNELS, DEFAULT_INCIDENCE_DEG, WAVELENGTHS
 from .errors import PaintscanError
 from .parameters import Choice, Number, Numbers
@@ -549,7 +550,7 @@ def reflectance_stage(scanset, archive, *, progress=None, method: str = DEFAULT_
                            method=method, prior=prior, noise=noise, noise_dof=noise_dof, min_shading=min_shading)
     template = xr.Dataset({"reflectance": (("wavelength", "y", "x"), estimate,
                                            reflectance_attrs(method, prior, noise, noise_dof))})
-    archive_io.declare(archive, template, {"reflectance": estimate.chunksize})
+    archive_io.declare(archive, template, {"reflectance": stored_chunks(estimate.chunks)})
     store_blocks(estimate, archive, "reflectance", progress=progress)
 
     preview = rgb_preview(stored(zarr.open_group(str(archive), mode="r", use_consolidated=False), "reflectance"))
@@ -558,5 +559,5 @@ def reflectance_stage(scanset, archive, *, progress=None, method: str = DEFAULT_
                  {"units": "1", "long_name": "sRGB preview under D65 (CIE 1931 2 degree), 8-bit"})},
         coords={"rgb_channel": ("rgb_channel", np.array(CHANNELS, dtype=object), {"long_name": "sRGB channel"})},
     )
-    archive_io.declare(archive, template, {"rgb": preview.chunksize})
+    archive_io.declare(archive, template, {"rgb": stored_chunks(preview.chunks)})
     store_blocks(preview, archive, "rgb", progress=progress)

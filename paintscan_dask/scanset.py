@@ -165,9 +165,22 @@ def _read_yaml(path: Path) -> dict:
 
 
 def _number(value, key: str, where: Path) -> float:
+    """``value`` as a finite float, else a ``ScanSetError`` naming ``key``."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ScanSetError(where, f"{key} must be a number, got {value!r}")
-    return float(value)
+        raise ScanSetError(where, f"{key} must be a number, got {_shown(value)}")
+    try:
+        number = float(value)
+    except OverflowError:
+        number = float("inf")
+    if not np.isfinite(number):
+        raise ScanSetError(where, f"{key} must be a finite number, got {_shown(value)}")
+    return number
+
+
+def _shown(value, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters, for one-line messages."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def _pixel_pitch(config: dict, where: Path) -> float:

@@ -54,7 +54,7 @@ from . import archive as archive_io
 from .blockstore import store_blocks
 from .observations import is_stored, stored_with_halo
 from .warp import DEFAULT_KERNEL, KERNELS
-from .chunking import with_halo_blocks
+from .chunking import stored_chunks, with_halo_blocks
 from .errors import PaintscanError
 from .parameters import Choice, Integer, Number
 
@@ -530,5 +530,5 @@ def select(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, thr
     attrs = {"units": "1", "long_name": "observation kept by data selection", "method": method,
              **{k: v if isinstance(v, str) else float(v) for k, v in effective.items() if v is not None}}
     template = xr.Dataset({"valid": (("direction", "lamp", "y", "x"), valid, attrs)})
-    archive_io.declare(archive, template, {"valid": valid.chunksize})
+    archive_io.declare(archive, template, {"valid": stored_chunks(valid.chunks)})
     store_blocks(valid, archive, "valid", progress=progress)

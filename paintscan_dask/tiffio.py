@@ -54,7 +54,7 @@ def inspect_scan(path) -> ScanInfo:
     except ScanSetError:
         raise
     except Exception as exc:  # tifffile raises many kinds on a damaged file
-        raise ScanSetError(path, f"not a readable TIFF ({exc})") from None
+        raise ScanSetError(path, f"not a readable TIFF ({_short(exc)})") from None
 
 
 def _describe(path: Path, tif: tifffile.TiffFile) -> ScanInfo:
@@ -69,6 +69,8 @@ def _describe(path: Path, tif: tifffile.TiffFile) -> ScanInfo:
         raise ScanSetError(path, "signed 16-bit samples; need 16-bit unsigned integer RGB")
     if page.samplesperpixel != 3:
         raise ScanSetError(path, f"{page.samplesperpixel} channel(s); need exactly 3 (RGB)")
+    if page.imagelength < 1 or page.imagewidth < 1:
+        raise ScanSetError(path, f"{page.imagelength} x {page.imagewidth} px: an empty image")
     planar = page.planarconfig == 2
     size = os.path.getsize(path)
     ends = [o + n for o, n in zip(page.dataoffsets, page.databytecounts)]
@@ -84,6 +86,12 @@ def _describe(path: Path, tif: tifffile.TiffFile) -> ScanInfo:
         byteorder=tif.byteorder,
         dpi=_dpi(page),
     )
+
+
+def _short(exc: BaseException) -> str:
+    """An exception in one short line."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= 100 else text[:97] + "..."
 
 
 def _dpi(page) -> float | None:
@@ -107,11 +115,19 @@ def read_window(info: ScanInfo, rows: tuple[int, int], cols: tuple[int, int]) ->
     (r0, r1), (c0, c1) = rows, cols
     if info.contiguous_offset is not None:
         return _read_contiguous(info, r0, r1, c0, c1)
-    store = tifffile.imread(info.path, aszarr=True)
+    try:
+        store = tifffile.imread(info.path, aszarr=True)
+    except Exception as exc:  # the header was checked: the file changed since
+        raise ScanSetError(info.path, f"not a readable TIFF any more ({_short(exc)})") from None
     try:
         import zarr
 
         window = zarr.open_array(store, mode="r")[(slice(None),) * info.planar + (slice(r0, r1), slice(c0, c1))]
+    except MemoryError:
+        raise
+    except Exception as exc:  # tifffile and the codecs raise many kinds on damaged strips or tiles
+        raise ScanSetError(info.path, f"damaged pixel data in rows {r0}-{r1 - 1}, columns {c0}-{c1 - 1} "
+                                      f"({_short(exc)})") from None
     finally:
         store.close()
     window = np.asarray(window, dtype=np.uint16)

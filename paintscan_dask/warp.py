@@ -24,6 +24,7 @@ from scipy import ndimage
 
 from . import archive as archive_io
 from .blockstore import store_parts
+from .chunking import regular, stored_chunks
 from .instrument import response_matrix, white_signal
 from .parameters import Choice, Integer
 
@@ -200,8 +201,7 @@ def _cube(archive, what, kernel, chunk, dtype):
     check_kernel(kernel)
     if dtype not in DTYPES:
         raise ValueError(f"dtype {dtype!r}: choose one of {', '.join(DTYPES)}")
-    spatial = (tuple(min(chunk, rows - r) for r in range(0, rows, chunk)),
-               tuple(min(chunk, cols - c) for c in range(0, cols, chunk)))
+    spatial = (regular(rows, chunk), regular(cols, chunk))
     lead = {"aligned": ((n_dir,), (n_lamp,), (3,)), "saturated": ((n_dir,), (n_lamp,)),
             "warped": ((n_dir,), (n_lamp,), (4,))}[what]
     out_dtype = np.dtype(bool) if what == "saturated" else np.dtype(dtype)
@@ -258,7 +258,8 @@ def warp(scanset, archive, *, progress=None, kernel: str = DEFAULT_KERNEL, chunk
         "saturated": (("direction", "lamp", "y", "x"), saturated,
                       {"units": "1", "long_name": "the warp touched a scan pixel at full scale"}),
     })
-    archive_io.declare(archive, template, {"aligned": aligned.chunksize, "saturated": saturated.chunksize})
+    archive_io.declare(archive, template, {"aligned": stored_chunks(aligned.chunks),
+                                           "saturated": stored_chunks(saturated.chunks)})
     both = _cube(archive, "warped", kernel, chunk, dtype)
     store_parts(both, archive, {"aligned": (slice(None), slice(None), slice(0, 3)),
                                 "saturated": (slice(None), slice(None), 3)}, progress=progress)

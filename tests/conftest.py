@@ -90,10 +90,12 @@ def scanset_dir(tmp_path):
 
 
 # ---- one simulated painting and its uninterrupted full-resolution run, shared by the whole-run tests ----
-PAINTING_SIZE = 256
+PAINTING_SHAPE = (263, 300)
 PAINTING_SEED = 11
-RUN_OPTIONS = ("--set", "ingest.chunk=128", "--set", "warp.chunk=128", "--set", "select.chunk=128")
-"""The default workflow with 128 px chunks, so that every stage of a 256 px painting writes several blocks."""
+CHUNK = 131
+RUN_OPTIONS = tuple(arg for stage in ("ingest", "warp", "select") for arg in ("--set", f"{stage}.chunk={CHUNK}"))
+"""The default workflow with 131 px chunks: every stage of the 263 x 300 px painting writes several blocks,
+the last row of them 1 px tall and the last column 38 px wide."""
 
 
 def paintscan_command(*args) -> list[str]:
@@ -112,10 +114,10 @@ class FullRun:
 
 @pytest.fixture(scope="session")
 def full_run(tmp_path_factory) -> FullRun:
-    """A simulated 256 px painting and the archive of `paintscan run` (default workflow, threads) on it."""
+    """A simulated 263 x 300 px painting and the archive of `paintscan run` (default workflow, threads) on it."""
     from paintscan_dask.simulate import simulate_scanset
 
-    scanset = simulate_scanset(tmp_path_factory.mktemp("painting") / "scanset", size=PAINTING_SIZE,
+    scanset = simulate_scanset(tmp_path_factory.mktemp("painting") / "scanset", size=PAINTING_SHAPE,
                                seed=PAINTING_SEED)
     archive = tmp_path_factory.mktemp("full") / "archive.zarr"
     run = FullRun(scanset, archive, 0.0)

@@ -145,11 +145,11 @@ def quicklook(full_run, tmp_path_factory):
 
 def test_quicklook_archive_has_the_binned_grid_in_mm(quicklook):
     ql, full = quicklook.ql, quicklook.full
-    n = binned_length(full.sizes["x"], FACTOR)
-    assert (ql.sizes["y"], ql.sizes["x"]) == (n, n) == (128, 128)
-    assert ql.raw.shape == full.raw.shape[:3] + (n, n)
+    rows, cols = binned_length(full.sizes["y"], FACTOR), binned_length(full.sizes["x"], FACTOR)
+    assert (ql.sizes["y"], ql.sizes["x"]) == (rows, cols) == (132, 150)  # 263 x 300 px binned by 2
+    assert ql.raw.shape == full.raw.shape[:3] + (rows, cols)
     for name in ("aligned", "valid", "reflectance", "normal", "albedo", "height", "rgb"):
-        assert ql[name].sizes["y"] == ql[name].sizes["x"] == n, name
+        assert (ql[name].sizes["y"], ql[name].sizes["x"]) == (rows, cols), name
     assert ql.attrs["pixel_pitch_mm"] == pytest.approx(FACTOR * full.attrs["pixel_pitch_mm"], rel=1e-12)
     # binned pixel (r, c) is centred on full-resolution pixel (N r, N c): the same mm
     np.testing.assert_allclose(ql.x.values, full.x.values[::FACTOR], rtol=1e-12, atol=1e-12)

@@ -1,26 +1,29 @@
-"""A run killed by SIGKILL at any moment, then rerun, gives the archive of an uninterrupted run."""
+"""A run killed by SIGKILL at any moment, in any stage, then rerun, gives the archive of an uninterrupted run;
+so does a run stopped by a full disk once there is space again."""
 
 from __future__ import annotations
 
+import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
 import textwrap
+import time
 
 import pytest
 
 from paintscan_dask import archive as archive_io
 from paintscan_dask import open_archive
 from paintscan_dask.errors import ArchiveError
-from paintscan_dask.pipeline import load_workflow, run
+from paintscan_dask.pipeline import STAGES, load_workflow, run
 
-from conftest import assert_same_archive, make_scanset
+from conftest import assert_same_archive, make_scanset, paintscan_command
 
 KILL_SEED = 2026
-KILLS = 3
 KILL_WINDOW = (0.05, 0.85)
-"""Kill moments are drawn over this share of the measured duration of an uninterrupted run (not up to its
+"""Kill moments are drawn over this share of the stage's duration in the uninterrupted run (not up to its
 very end: a run that happens to go faster than the measured one must still be caught)."""
 
 
@@ -32,40 +35,45 @@ def _assert_refused(archive):
         open_archive(archive)
 
 
-def _progress(archive) -> str:
-    """Where a killed run was: the stages finished and the one running."""
-    if not (archive / "zarr.json").is_file():
-        return "no archive yet"
-    stages = archive_io.read_attrs(archive).get("paintscan_stages", {})
-    return ", ".join(f"{s} {r.get('status')}" for s, r in stages.items()) or "archive created"
+def _copy(full_run, tmp_path):
+    target = tmp_path / "a.zarr"
+    shutil.copytree(full_run.archive, target)
+    return target
 
 
-def test_sigkill_at_random_moments_then_rerun_gives_the_uninterrupted_archive(tmp_path, full_run, record_property):
-    """`paintscan run` (default workflow) killed at three seeded random moments, each in the run that
-    resumes the one killed before, then rerun to the end. The archives
-    must agree bit for bit: the pipeline is deterministic (tokenized graphs, pure kernels, the same
-    chunks; two uninterrupted runs agree bit for bit), and a resumed stage recomputes whole blocks with
-    the same inputs, so any difference is a resumption bug, not rounding.
-    """
-    draw = random.Random(KILL_SEED)
-    archive = tmp_path / "a.zarr"
-    command = full_run.command(archive)
-    landed = []
-    for _ in range(KILLS):
-        moment = draw.uniform(*KILL_WINDOW) * full_run.seconds
-        victim = subprocess.Popen(command)
-        try:
-            victim.wait(timeout=moment)
-            break  # the resumed run finished before its moment: nothing left to interrupt
-        except subprocess.TimeoutExpired:
-            victim.send_signal(signal.SIGKILL)
-            assert victim.wait() == -signal.SIGKILL
-        _assert_refused(archive)
-        landed.append((round(moment, 2), _progress(archive)))
-    record_property("kill_moments_s", landed)
-    record_property("uninterrupted_run_s", round(full_run.seconds, 2))
-    assert landed, f"no kill landed within {full_run.seconds:.1f} s"
-    subprocess.run(command, check=True)
+def _status(archive, stage):
+    try:
+        return archive_io.read_attrs(archive)["paintscan_stages"].get(stage, {}).get("status")
+    except (OSError, ValueError, KeyError):  # zarr.json replaced at this very moment: look again
+        return None
+
+
+@pytest.mark.parametrize("stage", list(STAGES))
+def test_sigkill_during_each_stage_then_rerun_gives_the_uninterrupted_archive(tmp_path, full_run, stage):
+    """`paintscan run --from STAGE` on a copy of the finished archive, killed by SIGKILL at a seeded random
+    moment while STAGE runs, then rerun to the end (without --from): the archive of the uninterrupted run,
+    bit for bit. The pipeline is deterministic (tokenized graphs, pure kernels, the same chunks), and a
+    resumed stage recomputes whole blocks with the same inputs, so any difference is a resumption bug."""
+    seconds = archive_io.read_attrs(full_run.archive)["paintscan_stages"][stage]["seconds"]
+    draw = random.Random(f"{KILL_SEED}-{stage}")
+    archive = _copy(full_run, tmp_path)
+    fraction = draw.uniform(*KILL_WINDOW)
+    for _ in range(4):  # a run slower or faster than the measured one: kill earlier until it lands in STAGE
+        victim = subprocess.Popen(full_run.command(archive, "--from", stage))
+        deadline = time.monotonic() + 120
+        while _status(archive, stage) != "running" and victim.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert victim.poll() is None, f"the run ended before {stage} started"
+        time.sleep(fraction * seconds)
+        victim.send_signal(signal.SIGKILL)
+        assert victim.wait() == -signal.SIGKILL
+        if _status(archive, stage) != "complete":
+            break
+        fraction /= 3
+    else:
+        pytest.fail(f"no kill landed in {stage} ({seconds:.1f} s)")
+    _assert_refused(archive)
+    subprocess.run(full_run.command(archive), check=True)
     assert_same_archive(full_run.archive, archive)
     assert open_archive(archive).attrs["paintscan_status"] == archive_io.STATUS_COMPLETE
 
@@ -120,3 +128,31 @@ def test_sigkill_at_each_kind_of_write_then_rerun_gives_the_uninterrupted_archiv
     _assert_refused(archive)
     run(root, archive, workflow=load_workflow("ingest", overrides=INGEST_64))
     assert_same_archive(reference, archive)
+
+
+FULL_DISK = textwrap.dedent("""
+    set -u
+    mount -t tmpfs -o size=1m tmpfs "$DISK" || exit 90
+    "$@" -o "$DISK/a.zarr"; echo "first=$?"
+    mount -o remount,size=64m "$DISK" || exit 91
+    "$@" -o "$DISK/a.zarr"; echo "second=$?"
+    cp -r "$DISK/a.zarr" "$OUT"
+""")
+
+
+def test_a_full_disk_stops_a_stage_in_one_line_and_the_rerun_completes_once_there_is_space(tmp_path, small_scanset):
+    """In a private mount namespace, the archive lies on a 1 MB tmpfs: the ingest of 1.2 MB of scans fills it.
+    Then the tmpfs grows to 64 MB (space freed) and the same command completes the archive."""
+    root, reference = small_scanset
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    command = paintscan_command("-q", "ingest", root, "--set", *INGEST_64)
+    result = subprocess.run(["unshare", "--mount", "--map-root-user", "sh", "-c", FULL_DISK, "sh", *command],
+                            capture_output=True, text=True, env={**os.environ, "DISK": str(disk),
+                                                                 "OUT": str(tmp_path / "out.zarr")})
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "first=2" in result.stdout and "second=0" in result.stdout, result.stdout + result.stderr
+    errors = [line for line in result.stderr.splitlines() if line.startswith("paintscan:")]
+    assert len(errors) == 1 and errors[0].startswith("paintscan: error: stage ingest: no space left on the disk of ")
+    assert "free some space and run the same command again" in errors[0]
+    assert_same_archive(reference, tmp_path / "out.zarr")
