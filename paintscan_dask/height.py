@@ -892,6 +892,8 @@ PARAMETERS = {"overlap": Integer(minimum=0, maximum=4096, even=True), "laser_fus
               "cutoff_factor": Number(above=0), "smoothing": Number(minimum=0),
               "max_slope_deg": Number(above=0, below=90), "robust_iterations": Integer(minimum=0, maximum=20),
               "weight_floor": Number(above=0, maximum=1), "relief_gain": Number(above=0, optional=True)}
+PARAMETER_RULES = ((lambda p: p["relief_gain"] in (None, 1.0) or p["laser_fusion"] == "residual",
+                    "relief_gain applies to laser_fusion 'residual' only; drop it or use that fusion"),)
 
 
 def height_stage(scanset, archive, *, progress=None, overlap: int = DEFAULT_OVERLAP,

@@ -119,11 +119,13 @@ class Choice:
 
 @dataclass(frozen=True)
 class Numbers:
-    """A list of numbers > 0 (one per band); a single number for all too when ``scalar``."""
+    """A list of numbers > 0, one per band (``per_band``, checked against the scan set by ``check_bands``);
+    a single number for all too when ``scalar``."""
 
     optional: bool = False
     scalar: bool = False
     infinite: bool = False
+    per_band: bool = True
 
     def describe(self) -> str:
         one = "inf or " if self.infinite else ""
@@ -165,8 +167,9 @@ def defaults(function) -> dict:
             if p.kind is p.KEYWORD_ONLY and name != "progress"}
 
 
-def check(stage: str, function, specs: dict, params: dict) -> dict:
-    """Every parameter of ``stage`` (its defaults and ``params``), checked against ``specs``.
+def check(stage: str, function, specs: dict, params: dict, rules=()) -> dict:
+    """Every parameter of ``stage`` (its defaults and ``params``), checked against ``specs``, then against
+    ``rules``: ``(holds, text)`` pairs, ``holds(values)`` true when the values agree with each other.
 
     Raises
     ------
@@ -185,4 +188,16 @@ def check(stage: str, function, specs: dict, params: dict) -> dict:
             out[name] = specs[name].check(value)
         except ValueError as exc:
             raise PaintscanError(f"stage {stage}: parameter {name}={value!r} is not allowed; give {exc}") from None
+    for holds, text in rules:
+        if not holds(out):
+            raise PaintscanError(f"stage {stage}: {text}")
     return out
+
+
+def check_bands(stage: str, specs: dict, values: dict, bands: int) -> None:
+    """Refuse a per-band list of another length than the scan set's ``bands``."""
+    for name, spec in specs.items():
+        value = values.get(name)
+        if getattr(spec, "per_band", False) and isinstance(value, list) and len(value) != bands:
+            raise PaintscanError(f"stage {stage}: parameter {name} lists {len(value)} values; the scan set has "
+                                 f"{bands} bands (give one value per band, or one for all)")

@@ -52,6 +52,7 @@ class Stage:
     requires: tuple = ()  # stages whose outputs it reads
     uses: tuple = ()  # stages whose outputs it reads when the archive has them (else it recomputes them)
     outputs: tuple = ()  # variables written block by block (``blockstore``): reset when it runs afresh
+    rules: tuple = ()  # (holds, text): how its parameters must agree with each other (``parameters.check``)
 
 
 STAGES = {
@@ -63,7 +64,8 @@ STAGES = {
                      outputs=("normal", "albedo")),
     "reflectance": Stage(reflectance.reflectance_stage, reflectance.PARAMETERS, requires=("select", "normals"),
                          uses=("warp",), outputs=("reflectance", "rgb")),
-    "height": Stage(height.height_stage, height.PARAMETERS, requires=("normals",), outputs=("height",)),
+    "height": Stage(height.height_stage, height.PARAMETERS, requires=("normals",), outputs=("height",),
+                    rules=height.PARAMETER_RULES),
 }
 """Every stage by name, in the order of the method; a workflow picks and orders them."""
 
@@ -94,7 +96,8 @@ def checked(workflow: Workflow, where) -> Workflow:
             raise PaintscanError(f"{where}: unknown stage {name!r}; stages: {', '.join(STAGES)}")
         if not isinstance(params, dict):
             raise PaintscanError(f"{where}: stage {name} maps to {params!r}; give {{parameter: value}}")
-        stages[name] = parameters.check(name, STAGES[name].function, STAGES[name].parameters, params)
+        stage = STAGES[name]
+        stages[name] = parameters.check(name, stage.function, stage.parameters, params, stage.rules)
     return Workflow(workflow.name, stages, workflow.description)
 
 
@@ -412,6 +415,8 @@ def run(scanset_path, archive, *, workflow: Workflow | None = None, stages=None,
         raise PaintscanError(f"stage(s) {', '.join(unknown)} not in workflow {workflow.name} "
                              f"({', '.join(workflow.stages)})")
     scanset = load_scanset(scanset_path)
+    for name, values in workflow.stages.items():
+        parameters.check_bands(name, STAGES[name].parameters, values, len(scanset.bands))
     archive = Path(archive)
     with archive_io.locked(archive):
         records = {}

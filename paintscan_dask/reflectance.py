@@ -516,7 +516,7 @@ def rgb_preview(reflectance_array):
 
 # ----------------------------------------------------------------------------- stage
 
-PARAMETERS = {"method": Choice(*METHODS), "noise": Numbers(optional=True),
+PARAMETERS = {"method": Choice(*METHODS), "noise": Numbers(optional=True, scalar=True),
               "noise_dof": Numbers(optional=True, scalar=True, infinite=True),
               "min_shading": Number(minimum=0, below=1)}
 

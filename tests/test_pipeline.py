@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from paintscan_dask.errors import ArchiveError, PaintscanError
+from paintscan_dask.errors import PaintscanError
 from paintscan_dask.pipeline import load_workflow, run, scheduler, stage_parameters
 
 INGEST = load_workflow("ingest")

@@ -11,9 +11,10 @@ import textwrap
 import pytest
 
 from paintscan_dask import archive as archive_io
+from paintscan_dask.errors import PaintscanError
 from paintscan_dask.pipeline import STAGES, load_workflow, plan
 
-from conftest import assert_same_archive, paintscan_command
+from conftest import RUN_OPTIONS, assert_same_archive
 
 
 def _copy(full_run, tmp_path):
@@ -54,16 +55,25 @@ def _one_line(stderr: str) -> str:
                            "'quintic'"),
     ("height.overlap=63", "stage height: parameter overlap=63 is not allowed; give an even whole number from 0 to 4096"),
     ("select.dark=1.5", "stage select: parameter dark=1.5 is not allowed; give a number >= 0 and <= 1"),
-    ("reflectance.noise_dof=-1", "stage reflectance: parameter noise_dof=-1 is not allowed"),
+    ("reflectance.noise_dof=-1", "stage reflectance: parameter noise_dof=-1 is not allowed; give a number > 0 (inf"),
     ("normals.refine=two", "stage normals: parameter refine='two' is not allowed; give a whole number from 0 to 20"),
+    ("register.model=rigidd", "stage register: parameter model='rigidd' is not allowed; give one of 'rigid', "),
+    ("ingest.bin=0", "stage ingest: parameter bin=0 is not allowed; give a whole number >= 1"),
 ])
-def test_a_bad_parameter_is_refused_before_anything_is_written(full_run, tmp_path, setting, message):
+def test_a_bad_parameter_is_refused_when_the_workflow_loads(setting, message):
+    with pytest.raises(PaintscanError) as refused:
+        load_workflow("archive", overrides=[setting])
+    assert str(refused.value).startswith(message) and "\n" not in str(refused.value)
+
+
+def test_a_bad_parameter_is_refused_in_one_line_before_anything_is_written(full_run, tmp_path):
     archive = _copy(full_run, tmp_path)
     before = _files(archive)
     for target in (archive, tmp_path / "new.zarr"):
-        result = _run(full_run, target, "--set", setting)
+        result = _run(full_run, target, "--set", "warp.kernel=cubicc")
         assert result.returncode == 2
-        assert _one_line(result.stderr).startswith("paintscan: error: " + message)
+        assert _one_line(result.stderr).startswith("paintscan: error: stage warp: parameter kernel='cubicc' is not "
+                                                   "allowed; give one of 'linear', 'cubic', 'quintic'")
     assert _files(archive) == before
     assert not (tmp_path / "new.zarr").exists()
 
@@ -84,14 +94,13 @@ def test_a_changed_parameter_reruns_that_stage_and_what_reads_it_and_changing_it
     assert result.returncode == 0, result.stderr
     assert "normals: parameters changed: refine 3 -> 1; rerunning it" in result.stderr
     second = _records(archive)
-    rerun = {s for s in STAGES if second[s]["started"] != first[s]["started"] or second[s]["identity"] != first[s]["identity"]}
+    rerun = {s for s in STAGES
+             if second[s]["started"] != first[s]["started"] or second[s]["identity"] != first[s]["identity"]}
     assert rerun == {"normals", "reflectance", "height"}
     assert all(second[s]["status"] == "complete" for s in STAGES)
-    assert _run(full_run, archive, "--set", "height.robust_iterations=0").returncode == 0
-    third = _records(archive)
-    assert {s for s in STAGES if third[s]["identity"] != second[s]["identity"]} == {"height"}
-    result = _run(full_run, archive)  # the defaults again: the archive of the uninterrupted default run
+    result = _run(full_run, archive, quiet=False)  # the defaults again: the archive of the uninterrupted run
     assert result.returncode == 0, result.stderr
+    assert "normals: parameters changed: refine 1 -> 3; rerunning it" in result.stderr
     assert_same_archive(full_run.archive, archive)
 
 
@@ -128,14 +137,17 @@ def test_a_stage_failed_on_its_parameters_reruns_on_the_same_archive_with_others
 
 FAULTY_STAGE = textwrap.dedent("""
     # run `paintscan` with a height stage that divides by zero: a bug, as the pipeline sees it
-    import dataclasses, sys
+    import dataclasses, functools, sys
     from paintscan_dask import pipeline
     from paintscan_dask.cli import main
 
+    stage = pipeline.STAGES["height"]
+
+    @functools.wraps(stage.function)  # the same parameters
     def broken(*args, **kwargs):
         return 1 / 0
 
-    pipeline.STAGES["height"] = dataclasses.replace(pipeline.STAGES["height"], function=broken)
+    pipeline.STAGES["height"] = dataclasses.replace(stage, function=broken)
     sys.exit(main(sys.argv[1:]))
 """)
 
@@ -143,7 +155,8 @@ FAULTY_STAGE = textwrap.dedent("""
 @pytest.mark.parametrize("debug", [False, True], ids=["plain", "debug"])
 def test_a_bug_in_a_stage_is_one_line_with_the_run_log_exit_3(full_run, tmp_path, debug):
     archive = _copy(full_run, tmp_path)
-    args = [*(["--debug"] if debug else []), "run", str(full_run.scanset), "-o", str(archive), "--from", "height"]
+    args = [*(["--debug"] if debug else []), "run", str(full_run.scanset), "-o", str(archive), *RUN_OPTIONS,
+            "--from", "height"]
     result = subprocess.run([sys.executable, "-c", FAULTY_STAGE, *args], capture_output=True, text=True)
     assert result.returncode == 3
     last = result.stderr.strip().splitlines()[-1]

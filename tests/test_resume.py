@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import random
-import shutil
 import signal
 import subprocess
 import sys
@@ -35,12 +34,6 @@ def _assert_refused(archive):
         open_archive(archive)
 
 
-def _copy(full_run, tmp_path):
-    target = tmp_path / "a.zarr"
-    shutil.copytree(full_run.archive, target)
-    return target
-
-
 def _status(archive, stage):
     try:
         return archive_io.read_attrs(archive)["paintscan_stages"].get(stage, {}).get("status")
@@ -48,31 +41,35 @@ def _status(archive, stage):
         return None
 
 
-@pytest.mark.parametrize("stage", list(STAGES))
-def test_sigkill_during_each_stage_then_rerun_gives_the_uninterrupted_archive(tmp_path, full_run, stage):
-    """`paintscan run --from STAGE` on a copy of the finished archive, killed by SIGKILL at a seeded random
-    moment while STAGE runs, then rerun to the end (without --from): the archive of the uninterrupted run,
-    bit for bit. The pipeline is deterministic (tokenized graphs, pure kernels, the same chunks), and a
-    resumed stage recomputes whole blocks with the same inputs, so any difference is a resumption bug."""
-    seconds = archive_io.read_attrs(full_run.archive)["paintscan_stages"][stage]["seconds"]
-    draw = random.Random(f"{KILL_SEED}-{stage}")
-    archive = _copy(full_run, tmp_path)
-    fraction = draw.uniform(*KILL_WINDOW)
-    for _ in range(4):  # a run slower or faster than the measured one: kill earlier until it lands in STAGE
-        victim = subprocess.Popen(full_run.command(archive, "--from", stage))
-        deadline = time.monotonic() + 120
-        while _status(archive, stage) != "running" and victim.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert victim.poll() is None, f"the run ended before {stage} started"
-        time.sleep(fraction * seconds)
-        victim.send_signal(signal.SIGKILL)
-        assert victim.wait() == -signal.SIGKILL
-        if _status(archive, stage) != "complete":
-            break
-        fraction /= 3
-    else:
-        pytest.fail(f"no kill landed in {stage} ({seconds:.1f} s)")
-    _assert_refused(archive)
+def test_sigkill_during_every_stage_then_rerun_gives_the_uninterrupted_archive(tmp_path, full_run, record_property):
+    """`paintscan run` (default workflow) killed by SIGKILL once in every stage, each kill in the run that
+    resumes the one killed before, at a seeded random moment of the stage (a share of its duration in the
+    uninterrupted run), then rerun to the end: the archive of the uninterrupted run, bit for bit. The
+    pipeline is deterministic (tokenized graphs, pure kernels, the same chunks), and a resumed stage
+    recomputes whole blocks with the same inputs, so any difference is a resumption bug."""
+    durations = {s: r["seconds"] for s, r in archive_io.read_attrs(full_run.archive)["paintscan_stages"].items()}
+    draw = random.Random(KILL_SEED)
+    archive = tmp_path / "a.zarr"
+    landed = {}
+    for stage in STAGES:
+        fraction = draw.uniform(*KILL_WINDOW)
+        for _ in range(4):  # a run slower or faster than the measured one: kill earlier until it lands in STAGE
+            victim = subprocess.Popen(full_run.command(archive))
+            deadline = time.monotonic() + 120
+            while _status(archive, stage) != "running" and victim.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert victim.poll() is None, f"the run ended before {stage} started"
+            time.sleep(fraction * durations[stage])
+            victim.send_signal(signal.SIGKILL)
+            assert victim.wait() == -signal.SIGKILL
+            _assert_refused(archive)
+            if _status(archive, stage) != "complete":
+                landed[stage] = round(fraction * durations[stage], 2)
+                break
+            fraction /= 3
+        else:
+            pytest.fail(f"no kill landed in {stage} ({durations[stage]:.1f} s)")
+    record_property("kill_moments_s", landed)
     subprocess.run(full_run.command(archive), check=True)
     assert_same_archive(full_run.archive, archive)
     assert open_archive(archive).attrs["paintscan_status"] == archive_io.STATUS_COMPLETE
