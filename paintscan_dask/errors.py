@@ -10,8 +10,8 @@ class ScanSetError(PaintscanError):
 
     def __init__(self, path, problem: str):
         self.path = str(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
+        self.problem = " ".join(str(problem).split())  # one line, whatever a parser's message held
+        super().__init__(f"{self.path}: {self.problem}")
 
 
 class ArchiveError(PaintscanError):
@@ -27,7 +27,7 @@ class StageError(PaintscanError):
 
     def __init__(self, stage: str, problem: str):
         self.stage = stage
-        super().__init__(f"stage {stage}: {problem}")
+        super().__init__(f"stage {stage}: {' '.join(str(problem).split())}")
 
 
 class InternalError(Exception):

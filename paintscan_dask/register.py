@@ -292,6 +292,7 @@ class ScanSource:
         self.raw = zarr.open_array(self.archive, path="raw", mode="r")
         white = zarr.open_array(self.archive, path="white_raw", mode="r")
         self.n_dir, self.n_lamp, _, self.rows, self.cols = self.raw.shape
+        self.directions = np.asarray(zarr.open_array(self.archive, path="direction", mode="r")[...], dtype=float)
         wd = da.from_zarr(white)
         # typical white counts per (direction,) lamp, channel: the median of a coarse grid
         step = max(1, min(self.rows, self.cols) // 64)
@@ -412,7 +413,8 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None
         h = np.array([[np.sum(w * gx * gx), np.sum(w * gx * gy)], [np.sum(w * gx * gy), np.sum(w * gy * gy)]])
         tiles.append((r, c, feat, w, float(np.linalg.eigvalsh(h)[0])))
     if not tiles:
-        raise RegistrationError(f"{archive}: no textured tile in the reference scan")
+        raise RegistrationError(f"no textured tile of {tile_px} px in the reference scan ({src.rows} x {src.cols} px); "
+                                "try smaller tiles (--set register.tile_px=64)")
     strength = np.array([t[-1] for t in tiles])
     tiles = [t for t, s in zip(tiles, strength) if s >= 0.05 * np.percentile(strength, 90)]
 
@@ -421,8 +423,13 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None
             return np.hstack([np.eye(2), np.zeros((2, 1))]), np.eye(2, 3), 0.0, len(tiles)
         down, sat = src.downsampled(j, factor)
         feat, w = fill_masked(*chromaticity(down, sat, dark=dark, erode_px=0))
-        coarse_down, _ = sift_affine(ref_img, sift_image(feat, w, projection), (ref_w > 0).astype(np.uint8),
-                                     (w > 0).astype(np.uint8), ratio=ratio, ransac_px=2.0)
+        try:
+            coarse_down, _ = sift_affine(ref_img, sift_image(feat, w, projection), (ref_w > 0).astype(np.uint8),
+                                         (w > 0).astype(np.uint8), ratio=ratio, ransac_px=2.0)
+        except RegistrationError as exc:
+            raise RegistrationError(f"the scans of direction {src.directions[j]:g} do not match the reference "
+                                    f"scan's ({exc}): check that they show the same painting, or loosen the "
+                                    f"ratio test (--set register.ratio=0.8)") from None
         coarse = compose_affines(to_full, compose_affines(coarse_down, to_down))
         margin = int(np.ceil(6 + 2 * factor))
         windows = {}
@@ -449,7 +456,8 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None
                 found.append(affine[:, :2] @ (centre + v) + affine[:, 2] if q["converged"] else [np.nan] * 2)
             centres, found = np.array(centres, float).reshape(-1, 2), np.array(found, float).reshape(-1, 2)
             if np.isfinite(found).all(axis=1).sum() < 6:
-                raise RegistrationError(f"direction index {j}: too few tiles aligned")
+                raise RegistrationError(f"direction {src.directions[j]:g}: fewer than 6 of {len(tiles)} tiles "
+                                        f"aligned; try smaller tiles (--set register.tile_px=64)")
             affine, inliers, resid = fit_affine(centres, found, model=model)
         rms = float(np.sqrt(np.mean(resid[inliers] ** 2)))
         return affine, coarse, rms, int(inliers.sum())

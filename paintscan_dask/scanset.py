@@ -26,6 +26,8 @@ _REQUIRED = ("painting", "directions_deg", "lamps", "scans", "white", "white_ref
 _OPTIONAL = ("pixel_pitch_mm", "dpi", "reference_direction", "reflectance_prior", "laser_heights",
              "spectro_points", "spectro_radius_mm", "truth")
 DEFAULT_SPECTRO_RADIUS_MM = 0.5
+MIN_DIRECTIONS = 3
+"""Three lights not in one plane fix a normal (Eq. 9); directions are the lights' azimuths."""
 
 
 @dataclass(frozen=True)
@@ -203,6 +205,9 @@ def _directions(config: dict, where: Path) -> list[float]:
     directions = [_number(v, "each of directions_deg", where) for v in values]
     if len(set(directions)) != len(directions):
         raise ScanSetError(where, "directions_deg lists a direction twice")
+    if len(directions) < MIN_DIRECTIONS:
+        raise ScanSetError(where, f"directions_deg lists {len(directions)} direction(s); photometric stereo needs "
+                                  f"at least {MIN_DIRECTIONS} (any angles)")
     return directions
 
 
