@@ -292,7 +292,9 @@ class ScanSource:
         self.raw = zarr.open_array(self.archive, path="raw", mode="r")
         white = zarr.open_array(self.archive, path="white_raw", mode="r")
         self.n_dir, self.n_lamp, _, self.rows, self.cols = self.raw.shape
-        self.directions = np.asarray(zarr.open_array(self.archive, path="direction", mode="r")[...], dtype=float)
+        group = zarr.open_group(self.archive, mode="r", use_consolidated=False)
+        self.directions = (np.asarray(group["direction"][...], dtype=float) if "direction" in group
+                           else np.arange(self.n_dir, dtype=float))  # nominal angles, for messages
         wd = da.from_zarr(white)
         # typical white counts per (direction,) lamp, channel: the median of a coarse grid
         step = max(1, min(self.rows, self.cols) // 64)
