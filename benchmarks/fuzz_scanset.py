@@ -13,9 +13,9 @@ through ``load_scanset`` and the ingest workflow, and must end in a clean refusa
 - ``kinds/``: the first input of every kind of ending (refusal messages with their numbers blanked);
 - ``stats.json``: inputs run, endings by kind, bugs; rewritten every ``--every`` inputs.
 
-``--keep DIR`` copies ``bugs/`` and ``kinds/`` into DIR/TARGET with ``outcomes.json`` (input -> its ending
-by the current code; a bug not yet fixed stops it), the regression corpus that ``tests/test_fuzz_corpus.py``
-replays.
+``--keep DIR`` copies the bugs and one input per coarse kind of ending (the file and the message's first
+words) into DIR/TARGET with ``outcomes.json`` (input -> its ending by the current code; a bug not yet fixed
+stops it): the regression corpus that ``tests/test_fuzz_corpus.py`` replays.
 """
 
 from __future__ import annotations
@@ -90,12 +90,18 @@ def main(argv=None):
 
 
 def keep(out: Path, corpus: Path, seed: Path) -> None:
-    """Copy the kinds and bugs of a fuzzing run into ``corpus``, each with its ending by the current code."""
+    """Copy into ``corpus`` every bug input and one input per coarse kind of ending (the file and the first
+    words of the message), each with its ending by the current code."""
     corpus.mkdir(parents=True, exist_ok=True)
     target = out.name
-    outcomes = {}
-    for path in sorted([*(out / "kinds").glob("*.bin"), *(out / "bugs").glob("*.bin")]):
-        outcomes[path.stem] = harness.check(seed, target, path.read_bytes())  # a Bug left unfixed stops here
+    outcomes, coarse = {}, set()
+    for path in sorted([*(out / "bugs").glob("*.bin"), *(out / "kinds").glob("*.bin")]):
+        outcome = harness.check(seed, target, path.read_bytes())  # a bug left unfixed stops here
+        key = " ".join(kind(outcome).split()[:4])
+        if path.parent.name == "kinds" and key in coarse:
+            continue
+        coarse.add(key)
+        outcomes[path.stem] = outcome
         shutil.copy(path, corpus / path.name)
     (corpus / "outcomes.json").write_text(json.dumps(outcomes, indent=1, sort_keys=True) + "\n")
 

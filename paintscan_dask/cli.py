@@ -184,6 +184,8 @@ def _terminal_logging(quiet: bool) -> None:
     logger.handlers[:] = [handler]
     logger.setLevel(logging.INFO)
     logger.propagate = False
+    # tifffile logs each odd tag of a damaged file; the one-line refusal says what matters
+    logging.getLogger("tifffile").setLevel(logging.CRITICAL)
 
 
 def main(argv=None) -> int:

@@ -71,12 +71,19 @@ def _describe(path: Path, tif: tifffile.TiffFile) -> ScanInfo:
         raise ScanSetError(path, f"{page.samplesperpixel} channel(s); need exactly 3 (RGB)")
     if page.imagelength < 1 or page.imagewidth < 1:
         raise ScanSetError(path, f"{page.imagelength} x {page.imagewidth} px: an empty image")
-    planar = page.planarconfig == 2
+    if page.planarconfig not in (1, 2):
+        raise ScanSetError(path, f"invalid PlanarConfiguration tag {int(page.planarconfig)}; need 1 or 2")
+    axes = tif.series[0].axes
+    if axes not in ("YXS", "SYX"):
+        raise ScanSetError(path, f"pixels laid out as {axes!r}; need rows, columns and 3 samples (YXS or SYX)")
+    planar = axes == "SYX"  # what tifffile reads, whatever value the PlanarConfiguration tag holds
     size = os.path.getsize(path)
     ends = [o + n for o, n in zip(page.dataoffsets, page.databytecounts)]
     if not ends or max(ends) > size or min(page.databytecounts) == 0:
         raise ScanSetError(path, f"truncated: pixel data ends at byte {max(ends, default=0)}, file has {size}")
-    contiguous = page.compression == 1 and bool(page.is_contiguous)
+    # raw 16-bit samples in file order can be read by seeking; anything else goes through tifffile
+    contiguous = (page.compression == 1 and page.predictor == 1 and page.fillorder == 1
+                  and page.planarconfig in (1, 2) and bool(page.is_contiguous))
     return ScanInfo(
         path=path,
         rows=int(page.imagelength),
