@@ -770,13 +770,19 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
         return _bilinear(zw, np.asarray(rc, dtype=np.float64))
 
     def heights_at(rc):
-        """The tiled solution at points (row, col): one pinned window around each point, shared by the
-        points whose windows are the same (near the edges of a small painting, all of them)."""
-        half = max(256, 2 * depth)
+        """The tiled solution at points (row, col), from pinned windows of 2 ``half`` px a side on a grid
+        of step ``half``, clamped inside the painting: each point takes the window it sits nearest the
+        middle of, at least ``half / 2 >= depth`` px from any edge inside the painting (the tiles' halo),
+        and points share windows (on a painting of at most 2 ``half`` px a side, one for all)."""
+        half = max(256, 2 * depth) // f * f
+
+        def origin(v, size):
+            last = max(0, size - 2 * half) // f * f
+            return min(max(0, int(round((v - half) / half))) * half, last)
+
         windows = {}
         for i, (r, c) in enumerate(rc):
-            r0 = max(0, int((r - half) // f) * f)
-            c0 = max(0, int((c - half) // f) * f)
+            r0, c0 = origin(r, p.shape[0]), origin(c, p.shape[1])
             key = (r0, min(p.shape[0], r0 + 2 * half), c0, min(p.shape[1], c0 + 2 * half))
             windows.setdefault(key, []).append(i)
         jobs = []

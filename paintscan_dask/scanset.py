@@ -238,7 +238,10 @@ def _template_path(root: Path, config: dict, key: str, direction, lamp: str, whe
     template = config[key]
     if not isinstance(template, str):
         raise ScanSetError(where, f"{key} must be a path template string")
-    fields = {f for _, f, _, _ in string.Formatter().parse(template) if f is not None}
+    try:
+        fields = {f for _, f, _, _ in string.Formatter().parse(template) if f is not None}
+    except ValueError as exc:
+        raise ScanSetError(where, f"{key}: {template!r} is not a path template ({exc})") from None
     allowed = {"lamp", "direction"}
     if fields - allowed:
         raise ScanSetError(where, f"{key}: unknown placeholder(s) {sorted(fields - allowed)}; use {{lamp}}, {{direction}}")

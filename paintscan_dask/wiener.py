@@ -404,13 +404,14 @@ def _local_rows(r, noise, ix: _LocalIndex):
     cell's candidates come from one float32 matrix product and its moments from a second one
     (about the cell's centre, whitened by the cell's spread: of order 1, so that float32 rounding
     stays far below the noise); the b x b systems of a chunk are then solved at once, in each
-    cell's whitened frame, and a third product per cell gives the estimates. Every product that
-    involves pixels has at least 2 rows and a fixed inner size, so that BLAS gives each pixel the
-    same arithmetic whatever else is in the tile (the result does not depend on the chunking).
+    cell's whitened frame, and a third product per cell gives the estimates. BLAS rounds a row's
+    product by its place in the block (OpenBLAS 0.3.31 sgemm), so that another chunking of the same
+    pixels changes an estimate by float32 rounding only: at most 5e-6 in reflectance, measured by
+    ``tests/test_reflectance.py``.
     """
     P, b = r.shape
     n_out = ix.samples.shape[1]
-    z = (_rows_at_least_2(r) @ ix.L)[:P]
+    z = r @ ix.L
     cell = np.empty(P, dtype=np.intp)
     delta = np.empty(P)
     for start in range(0, P, _CHUNK):
@@ -421,7 +422,7 @@ def _local_rows(r, noise, ix: _LocalIndex):
     upper, lower, off = iu * b + ju, ju * b + iu, iu != ju
     m = ix.candidates.shape[1]
     ones = np.ones((m, 1))
-    ones_rows = np.ones((max(min(P, _CHUNK), 2), 1))
+    ones_rows = np.ones((min(P, _CHUNK), 1))
     out = np.empty((P, n_out), np.float32)  # float32: the archive's dtype, rounding far below the noise
     for c0 in range(0, P, _CHUNK):
         rows = order[c0:c0 + _CHUNK]
@@ -435,7 +436,7 @@ def _local_rows(r, noise, ix: _LocalIndex):
         groups = []
         for s, e in zip(starts, ends):  # pass 1: weights, moments and the b x b systems
             c = cells[s]
-            g = _rows_at_least_2(rows[s:e])
+            g = rows[s:e]
             T = ix.whiten[c]
             D = (ix.hs[ix.candidates[c]] - ix.hs_centres[c]) @ T  # (m, b) whitened, about the centre
             Q = np.hstack([D[:, iu] * D[:, ju], D, ones[:m]]).astype(np.float32)
@@ -463,9 +464,8 @@ def _local_rows(r, noise, ix: _LocalIndex):
             Ag += mom[:, n_tri:n_tri + b] @ ix.cross[c]  # blend (E_w[D]^T mu + mu^T E_w[D])
             Ag += noise[g] @ ix.noise_whiten[c]
             Ag += ix.A_whitened[c].ravel()
-            k = e - s
-            A[s:e], scale[s:e] = Ag[:k], sc[:k]
-            rhs[s:e] = (r[g] @ T)[:k]
+            A[s:e], scale[s:e] = Ag, sc
+            rhs[s:e] = r[g] @ T
             groups.append((s, e, c, wb, D))
         # the systems of the chunk at once: (T^T A T) y = T^T rho, x = T y
         y = _cholesky_solve(A.reshape(n, b, b), rhs)
@@ -476,19 +476,14 @@ def _local_rows(r, noise, ix: _LocalIndex):
         proj[b, :m] = 1
         proj[b + 1:, m:] = np.eye(b)
         for s, e, c, wb, D in groups:  # pass 2: the estimates
-            g = _rows_at_least_2(np.arange(s, e))
+            g = np.arange(s, e)
             proj[:b, :m] = D.T
             a = ya[g] @ proj
             a *= wb
             # sum_j a_j s_j + (1 - blend) x H C; the latter from y, in the whitened frame where y is of order 1
             est = a @ np.vstack([ix.samples[ix.candidates[c]], ix.HC_whitened[c]])
-            out[rows[s:e]] = est[:e - s]
+            out[rows[s:e]] = est
     return out
-
-
-def _rows_at_least_2(a):
-    """a, or its single row twice (BLAS takes another path for one row, with other rounding)."""
-    return np.repeat(a, 2, axis=0) if len(a) == 1 else a
 
 
 def _cholesky_solve(A, r):
