@@ -22,8 +22,8 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, ZstdCodec
 
-from paintscan_dask.scanset import load_scanset
-from paintscan_dask.tiffio import read_window
+from paintscan_dask.io.scanset import load_scanset
+from paintscan_dask.io.tiff import read_window
 
 CANDIDATES = {
     "blosc-zstd1-shuffle": [BloscCodec(cname="zstd", clevel=1, shuffle="shuffle")],

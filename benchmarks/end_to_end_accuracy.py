@@ -9,7 +9,7 @@
 
 For each case: simulate a scan set (placement errors +-3 degrees, +-2 mm; ColorChecker paints
 and their mixtures, which are not in the default prior), run the default workflow
-(`workflows/archive.yaml`) and score the archive with ``paintscan_dask.evaluate.table1``
+(`workflows/archive.yaml`) and score the archive with ``paintscan_dask.evaluation.metrics.table1``
 over the painting 2 % away from its edge. One row per case, then the issues' targets.
 """
 
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import xarray as xr
 
-from paintscan_dask.evaluate import table1
+from paintscan_dask.evaluation.metrics import table1
 from paintscan_dask.pipeline import run
 from paintscan_dask.cli import _angles, _scan_size
 from paintscan_dask.simulate import simulate_scanset

@@ -84,7 +84,7 @@ def main(argv=None):
             stats["seconds"] = time.time() - stats["started"]
             (out / "stats.json").write_text(json.dumps(stats, indent=1))
 
-    atheris.Setup([sys.argv[0], str(out / "corpus"), f"-max_total_time={args.seconds}", "-rss_limit_mb=4096",
+    atheris.Setup([sys.argv[0], str(out / "corpus"), f"-max_total_time={args.seconds}", "-rss_limit_mb=4096", "-timeout=60",
                    f"-artifact_prefix={out}/",  # libFuzzer's slow-unit-* and crash-* files go there
                    f"-max_len={max(4096, 2 * len(harness.seed_input(seed, args.target)))}"], one)
     atheris.Fuzz()

@@ -21,7 +21,7 @@ import dask.array as da
 import numpy as np
 from scipy import ndimage
 
-from paintscan_dask.conventions import UM_PER_MM
+from paintscan_dask.model.conventions import UM_PER_MM
 from paintscan_dask.height import height_dask, height_global, synthetic_relief
 
 

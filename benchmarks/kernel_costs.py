@@ -42,7 +42,7 @@ def measure(archive: str) -> dict:
     import zarr
 
     from paintscan_dask import height, normals, reflectance, select, warp
-    from paintscan_dask.observations import observations
+    from paintscan_dask.stages.observations import observations
 
     group = zarr.open_group(archive, mode="r", use_consolidated=False)
     obs = observations(archive)

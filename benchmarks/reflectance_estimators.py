@@ -50,12 +50,13 @@ import time
 import numpy as np
 
 from paintscan_dask import reflectance as rf
-from paintscan_dask import spectro, wiener
-from paintscan_dask.colour_preview import delta_e2000, rmse
-from paintscan_dask.conventions import WAVELENGTHS, painting_light_vector
-from paintscan_dask.instrument import response_matrix, responses_from_parts
-from paintscan_dask.priors import default_prior, km_mix, prior_from_sets
-from paintscan_dask.spectra import camera_sensitivities, illuminant_spd, reflectance_set
+from paintscan_dask import wiener
+from paintscan_dask.evaluation import spectro
+from paintscan_dask.model.colour import delta_e2000, rmse
+from paintscan_dask.model.conventions import WAVELENGTHS, painting_light_vector
+from paintscan_dask.model.instrument import response_matrix, responses_from_parts
+from paintscan_dask.model.priors import default_prior, km_mix, prior_from_sets
+from paintscan_dask.model.spectra import camera_sensitivities, illuminant_spd, reflectance_set
 
 DIRECTIONS = np.arange(0, 360, 45)
 WHITE_DN, WHITE_REFLECTANCE, FULL_WELL_E, READ_NOISE_DN, FULL_SCALE = 50000.0, 0.9, 40000.0, 3.0, 65535
@@ -201,7 +202,7 @@ def evaluate_painting(size, seed, geometry, methods, radius_mm, workdir=None, ti
     import xarray as xr
     from scipy.ndimage import map_coordinates
 
-    from paintscan_dask.scanset import load_scanset
+    from paintscan_dask.io.scanset import load_scanset
     from paintscan_dask.simulate import simulate_scanset
 
     out = Path(workdir or tempfile.mkdtemp()) / f"sim{size}_{seed}_{geometry}"

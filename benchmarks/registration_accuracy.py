@@ -21,11 +21,11 @@ import xarray as xr
 from scipy import ndimage
 
 from paintscan_dask.pipeline import Workflow, run
-from paintscan_dask.register import register, reprojection_error
-from paintscan_dask.scanset import load_scanset
-from paintscan_dask.select import select
+from paintscan_dask.register import reprojection_error
+from paintscan_dask.stages import register, select, warp
+from paintscan_dask.io.scanset import load_scanset
 from paintscan_dask.simulate import simulate_scanset
-from paintscan_dask.warp import to_painting_frame, warp
+from paintscan_dask.warp import to_painting_frame
 
 
 def make_case(root, *, size, seed, geometry):
@@ -77,10 +77,10 @@ def evaluate(root, *, size, seed, geometry, select_params=None, warp_params=None
     scans, archive = make_case(root, size=size, seed=seed, geometry=geometry)
     scanset = load_scanset(scans)
     start = time.perf_counter()
-    register(scanset, archive)
+    register.run(scanset, archive)
     t_reg = time.perf_counter() - start
-    warp(scanset, archive, **(warp_params or {}))
-    select(scanset, archive, **(select_params or {}))
+    warp.run(scanset, archive, **(warp_params or {}))
+    select.run(scanset, archive, **(select_params or {}))
     reg = registration_scores(archive, scans / "truth.zarr")
     masks, painting = truth_masks(scans / "truth.zarr")
     valid = xr.open_zarr(archive)["valid"].values

@@ -16,7 +16,7 @@ import numpy as np
 import xarray as xr
 import zarr
 
-from paintscan_dask.evaluate import default_edge_px, painting_mask
+from paintscan_dask.evaluation.metrics import default_edge_px, painting_mask
 from paintscan_dask.height import gradients_from_normals, height_global
 
 

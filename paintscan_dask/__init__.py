@@ -2,7 +2,7 @@
 
 from importlib.metadata import PackageNotFoundError, version
 
-from .errors import ArchiveError, PaintscanError, ScanSetError
+from paintscan_dask.errors import ArchiveError, PaintscanError, ScanSetError
 
 try:
     __version__ = version("paintscan-dask")
@@ -12,7 +12,7 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 
 def open_archive(name_or_path, **kwargs):
     """Open an archive by catalog name or path as an ``xarray.Dataset``; see ``archive.open_archive``."""
-    from .archive import open_archive as _open
+    from paintscan_dask.io.archive import open_archive as _open
 
     return _open(name_or_path, **kwargs)
 

@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from .errors import InternalError, PaintscanError
+from paintscan_dask.errors import InternalError, PaintscanError
 
 DEMO_SIZE = 2048
 DEMO_SEED = 2026
@@ -47,7 +47,7 @@ def _angles(text: str) -> tuple[float, ...]:
 
 
 def _simulate(args) -> None:
-    from .simulate import simulate_scanset
+    from paintscan_dask.simulate import simulate_scanset
 
     start = time.perf_counter()
     out = simulate_scanset(args.out, size=args.size, seed=args.seed, geometry=args.geometry,
@@ -58,7 +58,7 @@ def _simulate(args) -> None:
 
 
 def _run(args, workflow_name=None) -> None:
-    from .pipeline import load_workflow, run, scheduler
+    from paintscan_dask.pipeline import load_workflow, run, scheduler
 
     workflow = load_workflow(workflow_name or args.workflow, args.set)
     with scheduler(args.cluster, args.scheduler, dashboard_port=args.dashboard_port) as client:
@@ -68,9 +68,9 @@ def _run(args, workflow_name=None) -> None:
 
 
 def _demo(args) -> None:
-    from .pipeline import run, scheduler
-    from .report import write_report
-    from .simulate import simulate_scanset
+    from paintscan_dask.pipeline import run, scheduler
+    from paintscan_dask.evaluation.report import write_report
+    from paintscan_dask.simulate import simulate_scanset
 
     folder = Path(args.dir)
     scanset = folder / "scanset"
@@ -85,7 +85,7 @@ def _demo(args) -> None:
 
 
 def _verify(args) -> int:
-    from .verify import verify_archive
+    from paintscan_dask.io.verify import verify_archive
 
     report = verify_archive(args.archive, progress=log.info if not args.quiet else None)
     for line in report.lines():
@@ -94,7 +94,7 @@ def _verify(args) -> int:
 
 
 def _report(args) -> None:
-    from .report import write_report
+    from paintscan_dask.evaluation.report import write_report
 
     log.info("report written to %s", write_report(args.archive, args.output, truth=args.truth))
 
@@ -170,7 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _version() -> str:
-    from . import __version__
+    from paintscan_dask import __version__
 
     return __version__
 

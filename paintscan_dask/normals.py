@@ -72,8 +72,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .instrument import fit_luminance
-from .parameters import Choice, Integer, Number
+from paintscan_dask.model.instrument import fit_luminance
 
 LUMINANCE_METHODS = ("per_lamp", "six_band")
 ALBEDO_MODELS = ("per_lamp", "shared")
@@ -274,7 +273,7 @@ def photometric_stereo(luminance, valid, light, *, albedo_model: str = "per_lamp
 
     Examples
     --------
-    >>> from paintscan_dask.conventions import light_vector
+    >>> from paintscan_dask.model.conventions import light_vector
     >>> l = light_vector([0, 90, 180, 270], 45)[:, None, :]          # (4 directions, 1 lamp, 3)
     >>> n_true = np.array([0.3, -0.2, 0.933]); n_true /= np.linalg.norm(n_true)
     >>> I = 0.5 * (l @ n_true)[..., None]                             # one pixel
@@ -418,39 +417,3 @@ def normal_map_legend(size: int = 129, **options) -> np.ndarray:
     n = np.stack([x, y, np.sqrt(np.clip(1 - r2, 0, 1))])
     n[:, r2 > 1] = np.nan
     return normal_map_rgb(n, **options)
-
-
-PARAMETERS = {"albedo_model": Choice(*ALBEDO_MODELS), "min_rcond": Number(above=0, below=1),
-              "refine": Integer(minimum=0, maximum=20)}
-
-
-def normals_stage(scanset, archive, *, progress=None, albedo_model: str = "per_lamp",
-                  min_rcond: float = DEFAULT_MIN_RCOND, refine: int = 3) -> None:
-    """Stage ``normals``: ``normal`` (component, y, x) and ``albedo`` (y, x) from the selected observations."""
-    import dask.array as da
-    import xarray as xr
-
-    from . import archive as archive_io
-    from .blockstore import store_parts
-    from .chunking import stored_chunks
-    from .conventions import COMPONENTS
-    from .observations import observations
-
-    obs = observations(archive)
-    weights = luminance_weights(obs.H, n_lamps=obs.light.shape[1])
-    normal, albedo = normals_dask(obs.aligned, obs.valid, obs.light, weights=weights, albedo_model=albedo_model,
-                                  min_rcond=min_rcond, refine=refine)
-    template = xr.Dataset(
-        {
-            "normal": (("component", "y", "x"), normal,
-                       {"units": "1", "long_name": "unit surface normal (x right, y down, z toward the sensor)",
-                        "albedo_model": albedo_model}),
-            "albedo": (("y", "x"), albedo, {"units": "1", "long_name": "photometric-stereo albedo (white lamp)"}),
-        },
-        coords={"component": ("component", np.array(COMPONENTS, dtype=object), {"long_name": "vector component"})},
-    )
-    archive_io.declare(archive, template, {"normal": stored_chunks(normal.chunks),
-                                           "albedo": stored_chunks(albedo.chunks)})
-    store_parts(da.concatenate([normal, albedo[None]], axis=0).rechunk({0: 4}), archive,
-                {"normal": slice(0, 3), "albedo": 3},
-                progress=progress)

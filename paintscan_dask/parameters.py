@@ -27,7 +27,7 @@ import inspect
 import math
 from dataclasses import dataclass
 
-from .errors import PaintscanError
+from paintscan_dask.errors import PaintscanError
 
 
 @dataclass(frozen=True)

@@ -33,11 +33,12 @@ from pathlib import Path
 import dask
 import yaml
 
-from . import archive as archive_io
-from . import height, ingest, normals, parameters, reflectance, register, select, warp
-from .errors import ArchiveError, InternalError, PaintscanError, StageError
-from .runlog import TRACE_LOGGER, run_log
-from .scanset import SCANSET_FILE, ScanSet, load_scanset
+from paintscan_dask.io import archive as archive_io
+from paintscan_dask import parameters
+from paintscan_dask.stages import height, ingest, normals, reflectance, register, select, warp
+from paintscan_dask.errors import ArchiveError, InternalError, PaintscanError, StageError
+from paintscan_dask.runlog import TRACE_LOGGER, run_log
+from paintscan_dask.io.scanset import SCANSET_FILE, ScanSet, load_scanset
 
 log = logging.getLogger("paintscan")
 trace = logging.getLogger(TRACE_LOGGER)
@@ -56,15 +57,15 @@ class Stage:
 
 
 STAGES = {
-    "ingest": Stage(ingest.ingest, ingest.PARAMETERS, outputs=("raw", "white_raw")),
-    "register": Stage(register.register, register.PARAMETERS, requires=("ingest",)),
-    "warp": Stage(warp.warp, warp.PARAMETERS, requires=("register",), outputs=("aligned", "saturated")),
-    "select": Stage(select.select, select.PARAMETERS, requires=("register",), uses=("warp",), outputs=("valid",)),
-    "normals": Stage(normals.normals_stage, normals.PARAMETERS, requires=("select",), uses=("warp",),
+    "ingest": Stage(ingest.run, ingest.PARAMETERS, outputs=("raw", "white_raw")),
+    "register": Stage(register.run, register.PARAMETERS, requires=("ingest",)),
+    "warp": Stage(warp.run, warp.PARAMETERS, requires=("register",), outputs=("aligned", "saturated")),
+    "select": Stage(select.run, select.PARAMETERS, requires=("register",), uses=("warp",), outputs=("valid",)),
+    "normals": Stage(normals.run, normals.PARAMETERS, requires=("select",), uses=("warp",),
                      outputs=("normal", "albedo")),
-    "reflectance": Stage(reflectance.reflectance_stage, reflectance.PARAMETERS, requires=("select", "normals"),
+    "reflectance": Stage(reflectance.run, reflectance.PARAMETERS, requires=("select", "normals"),
                          uses=("warp",), outputs=("reflectance", "rgb")),
-    "height": Stage(height.height_stage, height.PARAMETERS, requires=("normals",), outputs=("height",),
+    "height": Stage(height.run, height.PARAMETERS, requires=("normals",), outputs=("height",),
                     rules=height.PARAMETER_RULES),
 }
 """Every stage by name, in the order of the method; a workflow picks and orders them."""
@@ -184,7 +185,7 @@ def software_versions() -> dict:
     import xarray
     import zarr
 
-    from . import __version__
+    from paintscan_dask import __version__
 
     return {"paintscan_dask": __version__, "numpy": numpy.__version__, "scipy": scipy.__version__,
             "dask": dask.__version__, "zarr": zarr.__version__, "xarray": xarray.__version__,

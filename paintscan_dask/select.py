@@ -46,17 +46,12 @@ import itertools
 
 import dask.array as da
 import numpy as np
-import xarray as xr
 import zarr
 from scipy import ndimage
 
-from . import archive as archive_io
-from .blockstore import store_blocks
-from .observations import is_stored, stored_with_halo
-from .warp import DEFAULT_KERNEL, KERNELS
-from .chunking import stored_chunks, with_halo_blocks
-from .errors import PaintscanError
-from .parameters import Choice, Integer, Number
+from paintscan_dask.stages.observations import is_stored
+from paintscan_dask.chunking import with_halo_blocks
+from paintscan_dask.errors import PaintscanError
 
 
 # ---- kernels ---------------------------------------------------------------------------
@@ -479,7 +474,7 @@ def valid_of_haloed(aligned, saturated, light, depth, *, method=DEFAULT_METHOD, 
 
 def _inputs(archive, kernel, chunk):
     """aligned, saturated (dask), light, and whether the first two are stored."""
-    from .warp import aligned_cube, saturated_cube
+    from paintscan_dask.warp import aligned_cube, saturated_cube
 
     group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
     light = np.asarray(group["light"][...])
@@ -494,41 +489,3 @@ def central_block(cube, size):
     rows, cols = cube.shape[-2:]
     r0, c0 = max((rows - size) // 2, 0), max((cols - size) // 2, 0)
     return cube[..., r0:r0 + size, c0:c0 + size]
-
-
-PARAMETERS = {"method": Choice(*METHODS), "threshold": Number(above=0, optional=True),
-              "dark": Number(minimum=0, maximum=1), "halo": Number(minimum=0, optional=True),
-              "kernel": Choice(*KERNELS), "chunk": Integer(minimum=1, maximum=16384),
-              "noise_sample_px": Integer(minimum=16)}
-
-
-def select(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, threshold: float | None = None,
-           dark: float = 0.25, halo: float | None = 1.0, kernel: str = DEFAULT_KERNEL, chunk: int = 512,
-           noise_sample_px: int = 256) -> None:
-    """Stage ``select``: store ``valid`` (direction, lamp, y, x).
-
-    Reads the stored ``aligned`` if the warp stage finished (each block its own haloed
-    window, ``stored_with_halo``), else computes it lazily (``kernel``, ``chunk``). For ``"lambertian"`` the noise sigma is measured once on the
-    central ``noise_sample_px`` square (so every chunk uses the same threshold).
-    """
-    aligned, saturated, light, from_store = _inputs(archive, kernel, chunk)
-    if method == "lambertian":
-        a, s = (np.asarray(x) for x in (central_block(aligned, noise_sample_px), central_block(saturated, noise_sample_px)))
-        params = {"noise": estimate_noise(a, light, s, dark=dark), "dark": dark, "halo": halo,
-                  **({} if threshold is None else {"threshold": threshold})}
-    else:
-        params = {} if threshold is None else {"threshold": threshold}
-    check_method(method, params)
-    depth = halo_px(method, params)
-    if from_store and aligned.chunks[3:] == saturated.chunks[2:]:
-        valid = valid_of_haloed(stored_with_halo(archive, "aligned", depth), stored_with_halo(archive, "saturated", depth),
-                                light, depth, method=method, **params)
-    else:
-        valid = valid_cube(aligned, light, saturated, method=method, **params)
-    effective = {name: p.default for name, p in inspect.signature(METHODS[method]).parameters.items()
-                 if p.kind is p.KEYWORD_ONLY} | params
-    attrs = {"units": "1", "long_name": "observation kept by data selection", "method": method,
-             **{k: v if isinstance(v, str) else float(v) for k, v in effective.items() if v is not None}}
-    template = xr.Dataset({"valid": (("direction", "lamp", "y", "x"), valid, attrs)})
-    archive_io.declare(archive, template, {"valid": stored_chunks(valid.chunks)})
-    store_blocks(valid, archive, "valid", progress=progress)

@@ -18,15 +18,11 @@ from pathlib import Path
 import cv2
 import dask.array as da
 import numpy as np
-import xarray as xr
 import zarr
 from scipy import ndimage
 
-from . import archive as archive_io
-from .blockstore import store_parts
-from .chunking import regular, stored_chunks
-from .instrument import response_matrix, white_signal
-from .parameters import Choice, Integer
+from paintscan_dask.chunking import regular
+from paintscan_dask.model.instrument import response_matrix, white_signal
 
 FULL_SCALE = 65535
 KERNELS = {"linear": 1, "cubic": 3, "quintic": 5}
@@ -238,31 +234,6 @@ def saturated_cube(archive, *, kernel=DEFAULT_KERNEL, chunk=DEFAULT_CHUNK) -> da
     return _cube(archive, "saturated", kernel, chunk, "float32")
 
 
-PARAMETERS = {"kernel": Choice(*KERNELS), "chunk": Integer(minimum=1, maximum=16384), "dtype": Choice(*DTYPES)}
-
-
-def warp(scanset, archive, *, progress=None, kernel: str = DEFAULT_KERNEL, chunk: int = DEFAULT_CHUNK,
-         dtype: str = DEFAULT_DTYPE) -> None:
-    """Stage ``warp``: store ``aligned`` and ``saturated`` (painting frame), block by block, resumably.
-
-    Each block is resampled once: a cube of both (``saturated`` as a fourth channel of
-    ``aligned``'s dtype) feeds the two variables through ``store_parts``.
-    """
-    check_kernel(kernel)
-    aligned = aligned_cube(archive, kernel=kernel, chunk=chunk, dtype=dtype)
-    saturated = saturated_cube(archive, kernel=kernel, chunk=chunk)
-    template = xr.Dataset({
-        "aligned": (("direction", "lamp", "channel", "y", "x"), aligned,
-                    {"units": "1", "long_name": "white-normalised values (units of H s), painting frame; "
-                                                "NaN where uncovered", "interpolation": kernel}),
-        "saturated": (("direction", "lamp", "y", "x"), saturated,
-                      {"units": "1", "long_name": "the warp touched a scan pixel at full scale"}),
-    })
-    archive_io.declare(archive, template, {"aligned": stored_chunks(aligned.chunks),
-                                           "saturated": stored_chunks(saturated.chunks)})
-    both = _cube(archive, "warped", kernel, chunk, dtype)
-    store_parts(both, archive, {"aligned": (slice(None), slice(None), slice(0, 3)),
-                                "saturated": (slice(None), slice(None), 3)}, progress=progress)
 
 
 def to_painting_frame(mask, affine, shape):

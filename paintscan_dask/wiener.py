@@ -58,9 +58,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .conventions import WAVELENGTHS
-from .errors import PaintscanError
-from .priors import Prior, as_prior
+from paintscan_dask.model.conventions import WAVELENGTHS
+from paintscan_dask.errors import PaintscanError
+from paintscan_dask.model.priors import Prior, as_prior
 
 ADAPTIVE_NEIGHBOURS = 80
 """Prior samples in each pixel's local prior (``adaptive-wiener``)."""
@@ -598,7 +598,7 @@ def estimate_reflectance(rho, H, *, method=DEFAULT_METHOD, prior=None, noise, co
 
     Examples
     --------
-    >>> from paintscan_dask.priors import Prior
+    >>> from paintscan_dask.model.priors import Prior
     >>> H = np.eye(6, 61) * 5.0
     >>> s = estimate_reflectance(np.full(6, 2.5), H, method="wiener",
     ...                          prior=Prior(np.full((2, 61), 0.5)), noise=0.0)
@@ -608,7 +608,7 @@ def estimate_reflectance(rho, H, *, method=DEFAULT_METHOD, prior=None, noise, co
     entry = check_method(method)
     rho_arr = np.asarray(rho)
     if rho_arr.ndim < 1:
-        raise PaintscanError(f"rho must be (bands, ...), got a scalar")
+        raise PaintscanError("rho must be (bands, ...), got a scalar")
     bands = rho_arr.shape[0]
     H = check_response_matrix(H, bands)
     var = check_noise(noise, bands)

@@ -13,9 +13,9 @@ import pytest
 import tifffile
 import yaml
 
-from paintscan_dask.conventions import WAVELENGTHS, band_names
-from paintscan_dask.instrument import responses_from_parts
-from paintscan_dask.spectra import camera_sensitivities, illuminant_spd
+from paintscan_dask.model.conventions import WAVELENGTHS, band_names
+from paintscan_dask.model.instrument import responses_from_parts
+from paintscan_dask.model.spectra import camera_sensitivities, illuminant_spd
 
 DIRECTIONS = [0, 90, 180, 270]
 LAMPS = ("white", "blue")

@@ -75,10 +75,10 @@ def check(seed: Path, target: str, data: bytes) -> str:
 
     Raises ``Bug`` for any other ending.
     """
-    from paintscan_dask import archive as archive_io
+    from paintscan_dask.io import archive as archive_io
     from paintscan_dask.errors import PaintscanError
     from paintscan_dask.pipeline import load_workflow, run
-    from paintscan_dask.verify import verify_archive
+    from paintscan_dask.io.verify import verify_archive
 
     with tempfile.TemporaryDirectory(prefix="fuzz-") as work:
         root = Path(work) / "scanset"

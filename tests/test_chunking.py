@@ -15,8 +15,8 @@ from hypothesis import strategies as st
 from scipy import ndimage
 
 from paintscan_dask.chunking import halo_blocks, merge_small_blocks, regular, stored_chunks, with_halo_blocks
-from paintscan_dask.conventions import UM_PER_MM, normals_from_gradients
-from paintscan_dask.evaluate import height_errors, interior, normal_errors
+from paintscan_dask.model.conventions import UM_PER_MM, normals_from_gradients
+from paintscan_dask.evaluation.metrics import height_errors, interior, normal_errors
 from paintscan_dask.height import height_dask, synthetic_relief
 from paintscan_dask.select import select_observations, valid_cube
 

@@ -6,9 +6,9 @@ import colour
 import numpy as np
 import pytest
 
-from paintscan_dask import colour_preview as cp
-from paintscan_dask.conventions import WAVELENGTHS
-from paintscan_dask.spectra import reflectance_set
+from paintscan_dask.model import colour as cp
+from paintscan_dask.model.conventions import WAVELENGTHS
+from paintscan_dask.model.spectra import reflectance_set
 
 
 def test_white_reflectance_is_srgb_white():

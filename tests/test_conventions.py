@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from paintscan_dask import conventions as cv
+from paintscan_dask.model import conventions as cv
 
 
 def test_rotation_turns_x_toward_y():

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from paintscan_dask.conventions import UM_PER_MM, normals_from_gradients, normals_from_height
-from paintscan_dask.evaluate import height_error_um
+from paintscan_dask.model.conventions import UM_PER_MM, normals_from_gradients, normals_from_height
+from paintscan_dask.evaluation.metrics import height_error_um
 from paintscan_dask.height import (block_mean, dct_poisson, fit_relief_gain, gradients_from_normals,
                                    height_dask, height_global, laser_cutoff_mm, plot_height, residual_scale_um,
                                    robust_poisson, synthetic_relief)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from paintscan_dask import archive as archive_io
+from paintscan_dask.io import archive as archive_io
 from paintscan_dask import open_archive
 from paintscan_dask.errors import ArchiveError
 from paintscan_dask.pipeline import load_workflow, run
@@ -188,7 +188,7 @@ def test_store_parts_writes_pieces_of_each_block_once(tmp_path):
     import dask.array as da
     import zarr
 
-    from paintscan_dask.blockstore import store_parts
+    from paintscan_dask.io.blockstore import store_parts
 
     archive = tmp_path / "parts.zarr"
     zarr.open_group(str(archive), mode="w")
@@ -208,7 +208,7 @@ def test_store_parts_index_tuples_cut_inner_axes_and_resume_per_block(tmp_path):
     import dask.array as da
     import zarr
 
-    from paintscan_dask.blockstore import store_parts
+    from paintscan_dask.io.blockstore import store_parts
 
     archive = tmp_path / "tuples.zarr"
     zarr.open_group(str(archive), mode="w")

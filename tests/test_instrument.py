@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from paintscan_dask import instrument
-from paintscan_dask.conventions import WAVELENGTHS
-from paintscan_dask.scanset import Lamp
-from paintscan_dask.spectra import (REFLECTANCE_SETS, camera_sensitivities, illuminant_spd, luminous_efficiency,
+from paintscan_dask.model import instrument
+from paintscan_dask.model.conventions import WAVELENGTHS
+from paintscan_dask.io.scanset import Lamp
+from paintscan_dask.model.spectra import (REFLECTANCE_SETS, camera_sensitivities, illuminant_spd, luminous_efficiency,
                                     reflectance_set)
 
 

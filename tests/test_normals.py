@@ -6,9 +6,9 @@ import dask.array as da
 import numpy as np
 import pytest
 
-from paintscan_dask.conventions import light_vector, normals_from_height
-from paintscan_dask.evaluate import angular_error_deg
-from paintscan_dask.instrument import response_matrix
+from paintscan_dask.model.conventions import light_vector, normals_from_height
+from paintscan_dask.evaluation.metrics import angular_error_deg
+from paintscan_dask.model.instrument import response_matrix
 from paintscan_dask.normals import (luminance, luminance_weights, normal_map_legend, normal_map_rgb, normals_dask,
                                     photometric_stereo)
 

@@ -14,9 +14,9 @@ from scipy import ndimage
 
 from paintscan_dask import open_archive
 from paintscan_dask.errors import PaintscanError
-from paintscan_dask.ingest import FULL_SCALE, binned_length
+from paintscan_dask.stages.ingest import FULL_SCALE, binned_length
 from paintscan_dask.pipeline import Workflow, load_workflow, run
-from paintscan_dask.spectro import sample_discs
+from paintscan_dask.evaluation.spectro import sample_discs
 
 from conftest import DIRECTIONS, LAMPS, make_scanset, paintscan_command
 
@@ -203,8 +203,8 @@ def test_quicklook_spectro_points_and_heights_agree_with_full_resolution(quicklo
 
 
 def test_report_of_a_quicklook_scores_against_the_truth_on_its_grid(quicklook, tmp_path):
-    from paintscan_dask.evaluate import table1, truth_on_grid
-    from paintscan_dask.report import write_report
+    from paintscan_dask.evaluation.metrics import table1, truth_on_grid
+    from paintscan_dask.evaluation.report import write_report
 
     truth = truth_on_grid(quicklook.truth, FACTOR)
     assert truth.paint.shape == (quicklook.ql.sizes["y"], quicklook.ql.sizes["x"])

@@ -7,13 +7,14 @@ import numpy as np
 import pytest
 
 from paintscan_dask import reflectance as rf
-from paintscan_dask import spectro, wiener
-from paintscan_dask.colour_preview import delta_e2000, rmse
-from paintscan_dask.conventions import WAVELENGTHS, painting_light_vector
+from paintscan_dask import wiener
+from paintscan_dask.evaluation import spectro
+from paintscan_dask.model.colour import delta_e2000, rmse
+from paintscan_dask.model.conventions import WAVELENGTHS, painting_light_vector
 from paintscan_dask.errors import PaintscanError
-from paintscan_dask.instrument import response_matrix, responses_from_parts
-from paintscan_dask.priors import DEFAULT_PRIOR_SETS, Prior, default_prior, km_mix, km_mixtures
-from paintscan_dask.spectra import camera_sensitivities, illuminant_spd, reflectance_set
+from paintscan_dask.model.instrument import response_matrix, responses_from_parts
+from paintscan_dask.model.priors import DEFAULT_PRIOR_SETS, Prior, default_prior, km_mix, km_mixtures
+from paintscan_dask.model.spectra import camera_sensitivities, illuminant_spd, reflectance_set
 
 DIRECTIONS = np.arange(0, 360, 45)
 N_WL = WAVELENGTHS.size
@@ -362,7 +363,7 @@ def test_rgb_preview_chunked_equals_kernel():
     refl[:, 2, 3] = np.nan
     lazy = rf.rgb_preview(da.from_array(refl, chunks=(N_WL, (4, 5), (6, 4))))
     assert lazy.dtype == np.uint8 and lazy.shape == (9, 10, 3) and lazy.chunks == ((4, 5), (6, 4), (3,))
-    from paintscan_dask.colour_preview import srgb_preview_kernel
+    from paintscan_dask.model.colour import srgb_preview_kernel
 
     np.testing.assert_array_equal(lazy.compute(), srgb_preview_kernel(refl))
     white = rf.rgb_preview(da.ones((N_WL, 2, 2), chunks=(N_WL, 1, 2))).compute()

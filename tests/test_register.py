@@ -8,7 +8,7 @@ import xarray as xr
 import zarr
 from scipy import ndimage
 
-from paintscan_dask.conventions import affine_rotation_deg, placement_affine
+from paintscan_dask.model.conventions import affine_rotation_deg, placement_affine
 from paintscan_dask.register import (chromaticity, fit_affine, lk_translation, prepare_features, register_archive,
                                      reprojection_error)
 
@@ -120,16 +120,14 @@ def test_simulated_scan_set_end_to_end(tmp_path):
     N the painting (238 px) holds fewer tiles (tile_px=64 here), which still suffices.
     """
     from paintscan_dask.pipeline import Workflow, run
-    from paintscan_dask.scanset import load_scanset
-    from paintscan_dask.select import select
+    from paintscan_dask.io.scanset import load_scanset
     from paintscan_dask.simulate import simulate_scanset
-    from paintscan_dask.warp import warp
-    from paintscan_dask.register import register
+    from paintscan_dask.stages import register, select, warp
 
     scans = simulate_scanset(tmp_path / "s", size=384, seed=5, geometry="opposite")
     archive = run(scans, tmp_path / "a.zarr", workflow=Workflow(name="ingest", stages={"ingest": {}}))
     scanset = load_scanset(scans)
-    register(scanset, archive, tile_px=64, max_tiles_per_side=8)
+    register.run(scanset, archive, tile_px=64, max_tiles_per_side=8)
     ds = xr.open_zarr(archive)
     truth = xr.open_zarr(scans / "truth.zarr")
     rows, cols = np.nonzero(truth["paint"].values[::2, ::2] > 0)
@@ -140,8 +138,8 @@ def test_simulated_scan_set_end_to_end(tmp_path):
     for name in ("affine", "rotation_deg", "light", "registration_residual_px"):
         assert {"units", "long_name"} <= set(ds[name].attrs)
     np.testing.assert_allclose(np.linalg.norm(ds["light"].values, axis=-1), 1.0)
-    warp(scanset, archive, chunk=128)
-    select(scanset, archive, chunk=128)
+    warp.run(scanset, archive, chunk=128)
+    select.run(scanset, archive, chunk=128)
     ds = xr.open_zarr(archive)
     assert ds["aligned"].dims == ("direction", "lamp", "channel", "y", "x")
     assert ds["aligned"].encoding["chunks"] == (8, 2, 3, 128, 128)

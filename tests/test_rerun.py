@@ -10,7 +10,7 @@ import textwrap
 
 import pytest
 
-from paintscan_dask import archive as archive_io
+from paintscan_dask.io import archive as archive_io
 from paintscan_dask.errors import PaintscanError
 from paintscan_dask.pipeline import STAGES, load_workflow, plan
 

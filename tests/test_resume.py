@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from paintscan_dask import archive as archive_io
+from paintscan_dask.io import archive as archive_io
 from paintscan_dask import open_archive
 from paintscan_dask.errors import ArchiveError
 from paintscan_dask.pipeline import STAGES, load_workflow, run

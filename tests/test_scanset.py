@@ -11,9 +11,9 @@ import pytest
 import tifffile
 import yaml
 
-from paintscan_dask.conventions import WAVELENGTHS
+from paintscan_dask.model.conventions import WAVELENGTHS
 from paintscan_dask.errors import ScanSetError
-from paintscan_dask.scanset import load_scanset
+from paintscan_dask.io.scanset import load_scanset
 
 from conftest import make_scanset, write_csv
 

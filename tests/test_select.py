@@ -6,7 +6,7 @@ import dask.array as da
 import numpy as np
 import pytest
 
-from paintscan_dask.conventions import light_vector
+from paintscan_dask.model.conventions import light_vector
 from paintscan_dask.errors import PaintscanError
 from paintscan_dask.select import (METHODS, estimate_noise, lambertian_select, median_over_directions, ratio_select,
                                    select_observations, valid_cube)
@@ -130,8 +130,8 @@ def test_local_scatter_spares_clean_observations_on_rough_paint():
 def test_stored_with_halo_reads_what_overlap_would(tmp_path):
     import zarr
 
-    from paintscan_dask.blockstore import PROGRESS_GROUP
-    from paintscan_dask.observations import stored_with_halo
+    from paintscan_dask.io.blockstore import PROGRESS_GROUP
+    from paintscan_dask.stages.observations import stored_with_halo
 
     data = np.random.default_rng(0).random((2, 3, 70, 90)).astype(np.float32)
     root = zarr.open_group(str(tmp_path / "a.zarr"), mode="w")

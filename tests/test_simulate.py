@@ -9,7 +9,7 @@ import tifffile
 import xarray as xr
 import yaml
 
-from paintscan_dask.conventions import WAVELENGTH_STEP_NM, affine_rotation_deg, light_vector, normals_from_height
+from paintscan_dask.model.conventions import WAVELENGTH_STEP_NM, affine_rotation_deg, light_vector, normals_from_height
 from paintscan_dask.errors import PaintscanError
 from paintscan_dask.simulate import simulate_scanset
 

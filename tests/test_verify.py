@@ -7,8 +7,8 @@ import subprocess
 
 import pytest
 
-from paintscan_dask import archive as archive_io
-from paintscan_dask.verify import verify_archive
+from paintscan_dask.io import archive as archive_io
+from paintscan_dask.io.verify import verify_archive
 
 from conftest import paintscan_command
 

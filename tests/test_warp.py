@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import zarr
 
-from paintscan_dask.conventions import WAVELENGTHS, placement_affine
-from paintscan_dask.instrument import response_matrix, white_signal
+from paintscan_dask.model.conventions import WAVELENGTHS, placement_affine
+from paintscan_dask.model.instrument import response_matrix, white_signal
 from paintscan_dask.warp import (aligned_cube, coverage, saturated_cube, source_window, warp_block,
                                  white_normalise)
 
@@ -146,6 +146,7 @@ def test_uncovered_block_is_all_nan():
 
 def test_warp_stage_stores_the_lazy_cubes_bit_for_bit_from_one_resampling(rotated_archive, monkeypatch):
     from paintscan_dask import warp as warp_module
+    from paintscan_dask.stages import warp as warp_stage
 
     archive, _, _ = rotated_archive
     calls = []
@@ -156,7 +157,7 @@ def test_warp_stage_stores_the_lazy_cubes_bit_for_bit_from_one_resampling(rotate
         return real(*args, **kwargs)
 
     monkeypatch.setattr(warp_module, "warp_block", counting)
-    warp_module.warp(None, archive, chunk=64)  # 200 x 170: 4 x 3 blocks, 2 directions
+    warp_stage.run(None, archive, chunk=64)  # 200 x 170: 4 x 3 blocks, 2 directions
     assert len(calls) == 4 * 3 * 2  # each block resampled once, not once per variable
     monkeypatch.setattr(warp_module, "warp_block", real)
     group = zarr.open_group(archive, mode="r")

@@ -5,6 +5,6 @@
 paint spectra, poses and the shadow / highlight / saturation masks of every scan.
 """
 
-from .writer import GEOMETRIES, simulate_scanset
+from paintscan_dask.simulate.writer import GEOMETRIES, simulate_scanset
 
 __all__ = ["GEOMETRIES", "simulate_scanset"]

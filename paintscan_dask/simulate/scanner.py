@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..conventions import (DEFAULT_INCIDENCE_DEG, UM_PER_MM, WAVELENGTH_STEP_NM, WAVELENGTHS, light_vector,
+from paintscan_dask.model.conventions import (DEFAULT_INCIDENCE_DEG, UM_PER_MM, WAVELENGTH_STEP_NM, WAVELENGTHS, light_vector,
                            normals_from_gradients, placement_affine)
-from ..spectra import camera_sensitivities, illuminant_spd
+from paintscan_dask.model.spectra import camera_sensitivities, illuminant_spd
 
 WHITE_LAMP = "FL11"
 """CIE FL11, a narrow triphosphor fluorescent lamp."""

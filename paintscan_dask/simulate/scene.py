@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..spectra import reflectance_set
+from paintscan_dask.model.spectra import reflectance_set
 
 PAINTING_FRACTION = 0.62
 """Side of the painting as a fraction of the scan side (it must fit at 45 degrees)."""

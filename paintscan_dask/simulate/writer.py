@@ -21,10 +21,10 @@ import numpy as np
 import tifffile
 import yaml
 
-from ..conventions import COMPONENTS, UM_PER_MM, WAVELENGTHS, band_names, compose_affines, invert_affine
-from ..errors import PaintscanError
-from .scanner import WHITE_REFLECTANCE, Lamp, Scanner, placement_poses, spectral_responses
-from .scene import PAINTING_FRACTION, Scene
+from paintscan_dask.model.conventions import COMPONENTS, UM_PER_MM, WAVELENGTHS, band_names, compose_affines, invert_affine
+from paintscan_dask.errors import PaintscanError
+from paintscan_dask.simulate.scanner import WHITE_REFLECTANCE, Lamp, Scanner, placement_poses, spectral_responses
+from paintscan_dask.simulate.scene import PAINTING_FRACTION, Scene
 
 DIRECTIONS_DEG = (0, 45, 90, 135, 180, 225, 270, 315)
 MIN_SIDE_PX = 128

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .conventions import CHANNELS, DEFAULT_INCIDENCE_DEG, WAVELENGTHS, band_names
-from .errors import ScanSetError
-from .tiffio import ScanInfo, inspect_scan
+from paintscan_dask.model.conventions import DEFAULT_INCIDENCE_DEG, WAVELENGTHS, band_names
+from paintscan_dask.errors import ScanSetError
+from paintscan_dask.io.tiff import ScanInfo, inspect_scan
 
 SCANSET_FILE = "scanset.yaml"
 MM_PER_INCH = 25.4

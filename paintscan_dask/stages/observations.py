@@ -13,10 +13,10 @@ import dask.array as da
 import numpy as np
 import zarr
 
-from .blockstore import PROGRESS_GROUP
-from .chunking import halo_blocks
-from .errors import ArchiveError
-from .instrument import response_matrix
+from paintscan_dask.io.blockstore import PROGRESS_GROUP
+from paintscan_dask.chunking import halo_blocks
+from paintscan_dask.errors import ArchiveError
+from paintscan_dask.model.instrument import response_matrix
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,7 @@ def observations(archive, *, chunk: int | None = None) -> Observations:
     ``chunk`` is the painting-frame chunk of a lazily recomputed ``aligned``;
     by default that of ``valid``.
     """
-    from .warp import aligned_cube
+    from paintscan_dask.warp import aligned_cube
 
     group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
     valid = stored(group, "valid")

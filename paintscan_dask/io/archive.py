@@ -21,9 +21,9 @@ import xarray as xr
 import yaml
 import zarr
 
-from .blockstore import compressors, reset_progress
-from .errors import ArchiveError
-from .runlog import LOG_FILE
+from paintscan_dask.io.blockstore import compressors, reset_progress
+from paintscan_dask.errors import ArchiveError
+from paintscan_dask.runlog import LOG_FILE
 
 ARCHIVE_FORMAT = "paintscan-archive/1"
 STATUS_COMPLETE = "complete"

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import tifffile
 
-from .errors import ScanSetError
+from paintscan_dask.errors import ScanSetError
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .conventions import WAVELENGTHS
-from .errors import PaintscanError
+from paintscan_dask.model.conventions import WAVELENGTHS
+from paintscan_dask.errors import PaintscanError
 
 
 @dataclass(frozen=True)
@@ -85,7 +85,7 @@ def spectro_point_errors(reflectance_array, xy_mm, measured, *, pitch_mm, radius
         paint area around the points (the simulator picks points whose disc of
         ``min(0.6, side / 60)`` mm holds one paint: ~0.17 mm on a 384 px test painting).
     """
-    from .colour_preview import delta_e2000, rmse
+    from paintscan_dask.model.colour import delta_e2000, rmse
 
     xy = np.asarray(xy_mm, dtype=np.float64).reshape(-1, 2)
     measured = np.asarray(measured, dtype=np.float64)

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .conventions import WAVELENGTH_STEP_NM, WAVELENGTHS, painting_light_vector
-from .spectra import luminous_efficiency
+from paintscan_dask.model.conventions import WAVELENGTH_STEP_NM, WAVELENGTHS, painting_light_vector
+from paintscan_dask.model.spectra import luminous_efficiency
 
 
 def response_matrix(responses) -> np.ndarray:

@@ -27,9 +27,9 @@ from itertools import combinations
 
 import numpy as np
 
-from .conventions import WAVELENGTHS
-from .errors import PaintscanError
-from .spectra import REFLECTANCE_SETS, reflectance_set
+from paintscan_dask.model.conventions import WAVELENGTHS
+from paintscan_dask.errors import PaintscanError
+from paintscan_dask.model.spectra import REFLECTANCE_SETS, reflectance_set
 
 DEFAULT_PRIOR_SETS = ("cie2017-tcs", "nist-cqs", "cie1995-tcs")
 """Measured sets of the built-in prior (none of them is the simulator's 'colorchecker')."""

@@ -20,14 +20,14 @@ import dask.array as da
 import numpy as np
 import xarray as xr
 
-from . import archive as archive_io
-from .blockstore import store_blocks
-from .chunking import regular
-from .conventions import CHANNELS, WAVELENGTHS, pixel_centres_mm
-from .errors import PaintscanError
-from .parameters import Integer
-from .scanset import ScanSet
-from .tiffio import read_window
+from paintscan_dask.io import archive as archive_io
+from paintscan_dask.io.blockstore import store_blocks
+from paintscan_dask.chunking import regular
+from paintscan_dask.model.conventions import CHANNELS, WAVELENGTHS, pixel_centres_mm
+from paintscan_dask.errors import PaintscanError
+from paintscan_dask.parameters import Integer
+from paintscan_dask.io.scanset import ScanSet
+from paintscan_dask.io.tiff import read_window
 
 RAW_CHUNK = 1024
 """Rows and columns of one chunk of ``raw`` (see docs/performance.md for the choice)."""
@@ -264,7 +264,7 @@ def calibration_variables(scanset: ScanSet) -> xr.Dataset:
 PARAMETERS = {"chunk": Integer(minimum=1, maximum=16384), "bin": Integer(minimum=1)}
 
 
-def ingest(scanset: ScanSet, archive, *, chunk: int = RAW_CHUNK, bin: int = 1, progress=None) -> None:
+def run(scanset: ScanSet, archive, *, chunk: int = RAW_CHUNK, bin: int = 1, progress=None) -> None:
     """Write ``raw`` and ``white_raw`` (and the calibration tables) into ``archive``.
 
     Parameters

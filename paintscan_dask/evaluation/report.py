@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from . import evaluate
-from .errors import ArchiveError
+from paintscan_dask.evaluation import metrics as evaluate
+from paintscan_dask.errors import ArchiveError
 
 PREVIEW_PX = 1024
 PAPER_TABLE1 = {  # the seed paper's Table 1, scanner column (REFERENCE section 6)
@@ -77,9 +77,9 @@ def _percent(share) -> str:
 
 
 def _sections(ds: xr.Dataset, truth: xr.Dataset | None) -> list[str]:
-    from .height import plot_height
-    from .normals import normal_map_rgb
-    from .spectro import plot_spectro_points
+    from paintscan_dask.height import plot_height
+    from paintscan_dask.normals import normal_map_rgb
+    from paintscan_dask.evaluation.spectro import plot_spectro_points
 
     out = []
     stages = ds.attrs.get("paintscan_stages", {})
@@ -119,7 +119,7 @@ def _sections(ds: xr.Dataset, truth: xr.Dataset | None) -> list[str]:
 
 def write_report(archive, output, *, truth=None) -> Path:
     """Write the HTML report of ``archive`` to ``output``; ``truth`` defaults to the scan set's."""
-    from .archive import open_archive
+    from paintscan_dask.io.archive import open_archive
 
     ds = open_archive(archive)
     if truth is None:

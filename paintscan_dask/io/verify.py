@@ -25,9 +25,9 @@ import numpy as np
 import zarr
 from zarr.codecs import Crc32cCodec
 
-from . import archive as archive_io
-from .blockstore import PROGRESS_GROUP
-from .errors import ArchiveError
+from paintscan_dask.io import archive as archive_io
+from paintscan_dask.io.blockstore import PROGRESS_GROUP
+from paintscan_dask.errors import ArchiveError
 
 READERS = 4
 """Threads that read and decode chunks (decompression and checksums release the GIL)."""
@@ -175,7 +175,7 @@ def _short(exc: BaseException) -> str:
 
 def _check_records(attrs: dict, arrays: dict, markers: dict, report: VerifyReport) -> None:
     """Finished stages have every block of their variables marked, and ran on the inputs stored now."""
-    from .pipeline import STAGES
+    from paintscan_dask.pipeline import STAGES
 
     records = attrs.get("paintscan_stages", {})
     for stage, record in records.items():

@@ -21,7 +21,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .spectra import colour_matching_functions, illuminant_spd
+from paintscan_dask.model.spectra import colour_matching_functions, illuminant_spd
 
 ILLUMINANT = "D65"
 RGB_DTYPE = np.uint8

@@ -10,8 +10,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from .conventions import WAVELENGTHS
-from .errors import PaintscanError
+from paintscan_dask.model.conventions import WAVELENGTHS
+from paintscan_dask.errors import PaintscanError
 
 
 def _shape():

@@ -14,9 +14,9 @@ import numpy as np
 import xarray as xr
 from scipy import ndimage
 
-from .chunking import with_halo_blocks
-from .normals import angle_between_deg
-from .spectro import spectro_point_errors
+from paintscan_dask.chunking import with_halo_blocks
+from paintscan_dask.normals import angle_between_deg
+from paintscan_dask.evaluation.spectro import spectro_point_errors
 
 LID_PAINT = 0
 """Paint index of the bed's lid in the simulator's truth: not part of the painting."""
