@@ -14,6 +14,10 @@ class ScanSetError(PaintscanError):
         super().__init__(f"{self.path}: {self.problem}")
 
 
+class ChoiceError(PaintscanError, ValueError):
+    """A value that is not one of the names a function accepts."""
+
+
 class ArchiveError(PaintscanError):
     """An archive is missing, incomplete, locked or of the wrong layout."""
 

@@ -27,7 +27,20 @@ import inspect
 import math
 from dataclasses import dataclass
 
-from paintscan_dask.errors import PaintscanError
+from paintscan_dask.errors import ChoiceError, PaintscanError
+
+
+def check_choice(what: str, value, choices):
+    """``value`` if it is one of ``choices``, else a ``ChoiceError`` naming what is allowed.
+
+    >>> check_choice("kernel", "cubicc", ("linear", "cubic"))
+    Traceback (most recent call last):
+    ...
+    paintscan_dask.errors.ChoiceError: kernel 'cubicc': choose one of 'linear', 'cubic'
+    """
+    if value not in choices:
+        raise ChoiceError(f"{what} {value!r}: choose one of {', '.join(map(repr, choices))}")
+    return value
 
 
 @dataclass(frozen=True)

@@ -35,10 +35,9 @@ import dask.array as da
 import numpy as np
 import zarr
 
-from paintscan_dask.model.conventions import affine_rotation_deg, compose_affines
+from paintscan_dask.model.conventions import FULL_SCALE, affine_rotation_deg, compose_affines
 from paintscan_dask.errors import RegistrationError
 
-FULL_SCALE = 65535
 MODELS = ("rigid", "similarity", "affine")
 
 

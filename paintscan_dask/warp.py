@@ -23,8 +23,8 @@ from scipy import ndimage
 
 from paintscan_dask.chunking import regular
 from paintscan_dask.model.instrument import response_matrix, white_signal
+from paintscan_dask.model.conventions import FULL_SCALE
 
-FULL_SCALE = 65535
 KERNELS = {"linear": 1, "cubic": 3, "quintic": 5}
 """Interpolation kernels by name: the order of the ``scipy.ndimage.map_coordinates`` spline.
 

@@ -14,7 +14,8 @@ from scipy import ndimage
 
 from paintscan_dask import open_archive
 from paintscan_dask.errors import PaintscanError
-from paintscan_dask.stages.ingest import FULL_SCALE, binned_length
+from paintscan_dask.model.conventions import FULL_SCALE
+from paintscan_dask.stages.ingest import binned_length
 from paintscan_dask.pipeline import Workflow, load_workflow, run
 from paintscan_dask.evaluation.spectro import sample_discs
 

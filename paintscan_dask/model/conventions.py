@@ -28,6 +28,8 @@ CHANNELS = ("R", "G", "B")
 COMPONENTS = ("x", "y", "z")
 DEFAULT_INCIDENCE_DEG = 45.0
 UM_PER_MM = 1000.0
+FULL_SCALE = 65535
+"""A scan sample at this value is clipped (16-bit unsigned scans, docs/scanset.md)."""
 
 
 def band_names(lamps) -> list[str]:

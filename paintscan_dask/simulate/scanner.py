@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from paintscan_dask.model.conventions import (DEFAULT_INCIDENCE_DEG, UM_PER_MM, WAVELENGTH_STEP_NM, WAVELENGTHS, light_vector,
-                           normals_from_gradients, placement_affine)
+from paintscan_dask.model.conventions import (DEFAULT_INCIDENCE_DEG, FULL_SCALE, UM_PER_MM, WAVELENGTH_STEP_NM,
+                                             WAVELENGTHS, light_vector, normals_from_gradients, placement_affine)
 from paintscan_dask.model.spectra import camera_sensitivities, illuminant_spd
 
 WHITE_LAMP = "FL11"
@@ -28,7 +28,6 @@ WHITE_DN = 50000.0
 WHITE_REFLECTANCE = 0.9
 FULL_WELL_E = 40000.0
 READ_NOISE_DN = 3.0
-FULL_SCALE = 65535
 
 
 def blue_filter(wavelengths=WAVELENGTHS):

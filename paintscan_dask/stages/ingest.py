@@ -23,7 +23,7 @@ import xarray as xr
 from paintscan_dask.io import archive as archive_io
 from paintscan_dask.io.blockstore import store_blocks
 from paintscan_dask.chunking import regular
-from paintscan_dask.model.conventions import CHANNELS, WAVELENGTHS, pixel_centres_mm
+from paintscan_dask.model.conventions import CHANNELS, FULL_SCALE, WAVELENGTHS, pixel_centres_mm
 from paintscan_dask.errors import PaintscanError
 from paintscan_dask.parameters import Integer
 from paintscan_dask.io.scanset import ScanSet
@@ -36,7 +36,6 @@ TASK_CHUNKS = 4
 """Chunks along a row that one ingest task reads and writes (a window of 1024 x 4096 px is 24 MiB)."""
 
 
-FULL_SCALE = 65535
 SATURATED_SHARE = 0.25
 """A binned pixel reads ``FULL_SCALE`` (saturated, so dropped by data selection) when more than this share
 of its area is at full scale; below it, it is the mean with the clipped pixels at full scale (a bright,
