@@ -11,7 +11,9 @@ through ``load_scanset`` and the ingest workflow, and must end in a clean refusa
 - ``corpus/``: libFuzzer's corpus;
 - ``bugs/``: every input that ended otherwise, with ``bugs.txt`` saying how;
 - ``kinds/``: the first input of every kind of ending (refusal messages with their numbers blanked);
-- ``stats.json``: inputs run, endings by kind, bugs; rewritten every ``--every`` inputs.
+- ``stats.json``: inputs run, endings by kind, bugs; rewritten every ``--every`` inputs;
+- ``timeout-*`` / ``crash-*``: libFuzzer's own artifacts; an input that runs over 60 s counts as a hang
+  and stops the run.
 
 ``--keep DIR`` copies the bugs and one input per coarse kind of ending (the file and the message's first
 words) into DIR/TARGET with ``outcomes.json`` (input -> its ending by the current code; a bug not yet fixed

@@ -1,12 +1,12 @@
 """Exactness of the tiled height against one in-memory global solve (run by hand).
 
-Integrates a synthetic relief (``height.synthetic_relief``: sag + tilt +
+Integrates a synthetic relief (``tests/reliefs.py``: sag + tilt +
 impasto strokes, several hundred um) from its exact central-difference
 slopes, and again with smooth non-integrable slope errors added (what real
 photometric normals have), once tiled (``height_dask``) and once in one
 piece (``height_global``), on the same coarse grid, and prints the RMS
-difference and the largest difference inside the blend bands. The issue's
-requirement: RMS <= 0.5 um.
+difference and the largest difference inside the blend bands. The bound the
+tests hold the tiles to: RMS <= 0.5 um.
 
     python benchmarks/height_tiling.py [--size 4096] [--chunk 1024] [--overlap 128] [--coarse-factor 8]
 """
@@ -14,7 +14,9 @@ requirement: RMS <= 0.5 um.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import dask
 import dask.array as da
@@ -22,7 +24,10 @@ import numpy as np
 from scipy import ndimage
 
 from paintscan_dask.model.conventions import UM_PER_MM
-from paintscan_dask.height import height_dask, height_global, synthetic_relief
+from paintscan_dask.stages.height import height_dask, height_global
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from reliefs import synthetic_relief  # noqa: E402  (a test fixture)
 
 
 def main(argv=None):

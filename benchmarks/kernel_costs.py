@@ -41,7 +41,11 @@ def measure(archive: str) -> dict:
     """Seconds of each kernel on the central block, once."""
     import zarr
 
-    from paintscan_dask import height, normals, reflectance, select, warp
+    from paintscan_dask.kernels import photometric_stereo as normals, selection as select
+    from paintscan_dask.kernels import integration
+    from paintscan_dask.stages import warp
+    from paintscan_dask.kernels.shading import reflectance_kernel
+    from paintscan_dask.model.priors import as_prior
     from paintscan_dask.stages.observations import observations
 
     group = zarr.open_group(archive, mode="r", use_consolidated=False)
@@ -61,12 +65,12 @@ def measure(archive: str) -> dict:
     refl_attrs = dict(group["reflectance"].attrs)
     noise = np.asarray(refl_attrs["noise_variance"], float)
     noise_dof = np.asarray([float(v) for v in refl_attrs["noise_dof"]])
-    prior = reflectance.as_prior(None)
+    prior = as_prior(None)
     weights = normals.luminance_weights(obs.H, n_lamps=obs.light.shape[1])
     pitch = float(group.attrs["pixel_pitch_mm"])
     w0, w1 = (rows - WINDOW) // 2, (cols - WINDOW) // 2
-    p, q = height.gradients_from_normals(np.asarray(group["normal"][:, w0:w0 + WINDOW, w1:w1 + WINDOW]))
-    scale = height.residual_scale_um(p, q, pitch_mm=pitch)
+    p, q = integration.gradients_from_normals(np.asarray(group["normal"][:, w0:w0 + WINDOW, w1:w1 + WINDOW]))
+    scale = integration.residual_scale_um(p, q, pitch_mm=pitch)
 
     path, affines, signal, (n_dir, n_lamp, scan_rows, scan_cols) = warp._archive_inputs(archive)
     warp_block = warp._block_function(path, affines, signal, (scan_rows, scan_cols), warp.DEFAULT_KERNEL,
@@ -76,10 +80,10 @@ def measure(archive: str) -> dict:
         "warp": lambda: warp_block(block_info=location),
         "select": lambda: select.select_observations(a_halo, obs.light, s_halo, method="lambertian", **select_params),
         "normals": lambda: normals.normals_from_observations(aligned, valid, obs.light, weights=weights),
-        "reflectance": lambda: reflectance.reflectance_kernel(
+        "reflectance": lambda: reflectance_kernel(
             aligned, valid, normal, obs.light, obs.H, incidence_deg=obs.incidence_deg, prior=prior, noise=noise,
             noise_dof=noise_dof, metric_noise=noise / aligned.shape[0]),
-        "height": lambda: height.robust_poisson(p, q, pitch_mm=pitch, scale_um=scale),
+        "height": lambda: integration.robust_poisson(p, q, pitch_mm=pitch, scale_um=scale),
     }
     kernels["reflectance"]()  # builds the prior's local-Wiener index once (cached per process)
     seconds = {}

@@ -1,6 +1,6 @@
 """Held-out evaluation and timing of the reflectance estimators (run by hand, ~1 min on 2 cores).
 
-Every estimator of ``wiener.METHODS`` is scored on test spectra that its prior never saw:
+Every estimator of ``estimation.METHODS`` is scored on test spectra that its prior never saw:
 
 - **development splits** (used to choose the default method and its constants): prior from one
   family of the default prior's own sets, test on the other family;
@@ -49,8 +49,8 @@ import time
 
 import numpy as np
 
-from paintscan_dask import reflectance as rf
-from paintscan_dask import wiener
+from paintscan_dask.kernels import estimation, shading
+from paintscan_dask.stages import reflectance as stage
 from paintscan_dask.evaluation import spectro
 from paintscan_dask.model.colour import delta_e2000, rmse
 from paintscan_dask.model.conventions import WAVELENGTHS, painting_light_vector
@@ -113,13 +113,13 @@ def evaluate(prior, tests, H, methods, rng, *, calibration_error=0.0, noise_seed
         errors = {method: ([], [], 0.0) for method in methods}
         for _ in range(noise_seeds):
             aligned, valid, light = observe(spectra, H, rng, calibration_error=calibration_error)
-            rho, count = rf.combine_observations(aligned, valid, None, light, 45.0)
-            sigma2 = rf.noise_variance(aligned, valid, None, light, 45.0)
+            rho, count = shading.combine_observations(aligned, valid, None, light, 45.0)
+            sigma2 = shading.noise_variance(aligned, valid, None, light, 45.0)
             for method in methods:
                 # warm caches
-                wiener.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
+                estimation.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
                 t0 = time.perf_counter()
-                est = wiener.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
+                est = estimation.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
                 dt = time.perf_counter() - t0
                 est = est[:, 0].T  # (n, 61)
                 e_list, de_list, total = errors[method]
@@ -150,14 +150,14 @@ def time_methods(rho, count, sigma2, H, prior, methods, repeats, truth=None):
     rho = np.asarray(rho, dtype=np.float32)
     n = rho.shape[1]
     for method in methods:  # untimed: builds the cached indexes (local-wiener, adaptive-wiener)
-        wiener.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
+        estimation.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
     wall = {m: [] for m in methods}
     cpu = {m: [] for m in methods}
     est = {}
     for _ in range(repeats):
         for method in methods:
             t0, c0 = time.perf_counter(), time.process_time()
-            est[method] = wiener.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
+            est[method] = estimation.estimate_reflectance(rho, H, method=method, prior=prior, noise=sigma2, count=count)
             wall[method].append(time.perf_counter() - t0)
             cpu[method].append(time.process_time() - c0)
     rows = []
@@ -184,8 +184,8 @@ def timing_pixels(n, rng, H):
     spectra = random_km_mixtures(reflectance_set("colorchecker"), n, rng)
     aligned, valid, light = observe(spectra, H, rng)
     valid &= rng.uniform(size=valid.shape) >= 0.2
-    rho, count = rf.combine_observations(aligned, valid, None, light, 45.0)
-    sigma2 = rf.noise_variance(aligned, valid, None, light, 45.0)
+    rho, count = shading.combine_observations(aligned, valid, None, light, 45.0)
+    sigma2 = shading.noise_variance(aligned, valid, None, light, 45.0)
     return rho[:, 0], count[:, 0], sigma2, spectra
 
 
@@ -233,10 +233,10 @@ def evaluate_painting(size, seed, geometry, methods, radius_mm, workdir=None, ti
     azimuths = np.array([lamp.azimuth_deg for lamp in ss.lamps])[None]
     light = painting_light_vector(azimuths, 45.0, truth.rotation_deg.values[:, None])
     cube = da.from_array(aligned, chunks=(n_dir, n_lamp, 3, 128, 128))
-    sigma2 = rf.noise_model_dask(cube, valid, truth.normal.values, light).variance
+    sigma2 = stage.noise_model_dask(cube, valid, truth.normal.values, light).variance
     if timing:
         t = min(timing, n)
-        rho, count = rf.combine_observations(aligned[..., :t, :t], valid[..., :t, :t], truth.normal.values[:, :t, :t],
+        rho, count = shading.combine_observations(aligned[..., :t, :t], valid[..., :t, :t], truth.normal.values[:, :t, :t],
                                              light)
         return time_methods(rho.reshape(len(rho), -1), count.reshape(len(count), -1), sigma2, H,
                             default_prior(), methods, repeats)
@@ -244,7 +244,7 @@ def evaluate_painting(size, seed, geometry, methods, radius_mm, workdir=None, ti
     for method in methods:
         for normal in (truth.normal.values, None):
             t0 = time.perf_counter()
-            refl = rf.reflectance(cube, valid, normal, light, H, method=method, noise=sigma2).compute()
+            refl = stage.reflectance(cube, valid, normal, light, H, method=method, noise=sigma2).compute()
             dt = time.perf_counter() - t0
             res = spectro.spectro_point_errors(refl, ss.spectro_xy_mm, ss.spectro, pitch_mm=ss.pixel_pitch_mm,
                                           radius_mm=radius_mm)
@@ -261,7 +261,7 @@ def main(argv=None):
     parser.add_argument("--calibration-error", type=float, default=0.0)
     parser.add_argument("--noise-seeds", type=int, default=1,
                         help="observe every test set this many times (independent noise); scores over all")
-    parser.add_argument("--methods", nargs="*", default=list(wiener.METHODS))
+    parser.add_argument("--methods", nargs="*", default=list(estimation.METHODS))
     parser.add_argument("--skip-dev", action="store_true")
     parser.add_argument("--skip-test", action="store_true")
     parser.add_argument("--painting", nargs=3, metavar=("SIZE", "SEED", "GEOMETRY"))

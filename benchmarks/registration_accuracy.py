@@ -20,12 +20,12 @@ import numpy as np
 import xarray as xr
 from scipy import ndimage
 
-from paintscan_dask.pipeline import Workflow, run
-from paintscan_dask.register import reprojection_error
-from paintscan_dask.stages import register, select, warp
+from paintscan_dask.evaluation.metrics import reprojection_error
 from paintscan_dask.io.scanset import load_scanset
+from paintscan_dask.kernels.resampling import to_painting_frame
+from paintscan_dask.pipeline import Workflow, run
 from paintscan_dask.simulate import simulate_scanset
-from paintscan_dask.warp import to_painting_frame
+from paintscan_dask.stages import register, select, warp
 
 
 def make_case(root, *, size, seed, geometry):
@@ -98,7 +98,7 @@ def kernel_accuracy(*, size=512, seed=3, shifts=((0.37, 0.61), (0.5, 0.5), (0.13
     Returns {kernel: (RMS error, 99th percentile |error|)}, relative to the median level of each band.
     """
     from paintscan_dask.simulate.writer import _Simulation
-    from paintscan_dask.warp import KERNELS, resample
+    from paintscan_dask.kernels.resampling import KERNELS, resample
 
     sim = _Simulation(size=size, seed=seed, geometry="same", placement_deg=3.0, placement_mm=2.0, dpi=600.0,
                       paints="colorchecker", tile=size)

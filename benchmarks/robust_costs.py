@@ -17,8 +17,8 @@ import time
 import numpy as np
 import zarr
 
-from paintscan_dask.height import dct_poisson, gradients_from_normals, residual_scale_um, robust_poisson
-from paintscan_dask.select import estimate_noise, lambertian_select
+from paintscan_dask.kernels.integration import dct_poisson, gradients_from_normals, residual_scale_um, robust_poisson
+from paintscan_dask.kernels.selection import estimate_noise, lambertian_select
 
 
 def central(array, size, leading=0):

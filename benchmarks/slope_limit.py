@@ -17,7 +17,8 @@ import xarray as xr
 import zarr
 
 from paintscan_dask.evaluation.metrics import default_edge_px, painting_mask
-from paintscan_dask.height import gradients_from_normals, height_global
+from paintscan_dask.kernels.integration import gradients_from_normals
+from paintscan_dask.stages.height import height_global
 
 
 def main(argv=None):

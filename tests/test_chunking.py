@@ -17,9 +17,11 @@ from scipy import ndimage
 from paintscan_dask.chunking import halo_blocks, merge_small_blocks, regular, stored_chunks, with_halo_blocks
 from paintscan_dask.model.conventions import UM_PER_MM, normals_from_gradients
 from paintscan_dask.evaluation.metrics import height_errors, interior, normal_errors
-from paintscan_dask.height import height_dask, synthetic_relief
-from paintscan_dask.select import select_observations, valid_cube
+from paintscan_dask.stages.height import height_dask
+from paintscan_dask.kernels.selection import select_observations
+from paintscan_dask.stages.select import valid_cube
 
+from reliefs import synthetic_relief
 from test_select import lights, scene
 
 PITCH = 0.05

@@ -1,4 +1,5 @@
-"""Integration of slopes, seamless tiling and laser fusion (height.py) on known surfaces."""
+"""Integration of slopes, seamless tiling and laser fusion (kernels.integration, kernels.laser_fusion,
+stages.height) on known surfaces."""
 
 from __future__ import annotations
 
@@ -10,9 +11,13 @@ from scipy import ndimage
 
 from paintscan_dask.model.conventions import UM_PER_MM, normals_from_gradients, normals_from_height
 from paintscan_dask.evaluation.metrics import height_error_um
-from paintscan_dask.height import (block_mean, dct_poisson, fit_relief_gain, gradients_from_normals,
-                                   height_dask, height_global, laser_cutoff_mm, plot_height, residual_scale_um,
-                                   robust_poisson, synthetic_relief)
+from paintscan_dask.evaluation.height_figure import plot_height
+from paintscan_dask.kernels.integration import (block_mean, dct_poisson, gradients_from_normals, residual_scale_um,
+                                                robust_poisson)
+from paintscan_dask.kernels.laser_fusion import fit_relief_gain, laser_cutoff_mm
+from paintscan_dask.stages.height import height_dask, height_global
+
+from reliefs import synthetic_relief
 
 PITCH = 0.05  # mm
 
@@ -150,7 +155,7 @@ def test_robust_tiles_with_ragged_chunks_agree_with_one_robust_solve():
                          pitch_mm=PITCH, coarse_factor=4)
     assert ragged.chunks == ((256, 256, 128), (200, 200, 200))
     d = ragged.compute() - one
-    assert np.sqrt(np.mean((d - d.mean()) ** 2)) < 0.5  # issue 5's bound for tiled against global
+    assert np.sqrt(np.mean((d - d.mean()) ** 2)) < 0.5  # the bound of tiled against global (above)
 
 
 def test_laser_points_pin_the_absolute_height_and_the_low_frequencies():

@@ -9,8 +9,9 @@ import pytest
 from paintscan_dask.model.conventions import light_vector, normals_from_height
 from paintscan_dask.evaluation.metrics import angular_error_deg
 from paintscan_dask.model.instrument import response_matrix
-from paintscan_dask.normals import (luminance, luminance_weights, normal_map_legend, normal_map_rgb, normals_dask,
-                                    photometric_stereo)
+from paintscan_dask.evaluation.normal_map import normal_map_legend, normal_map_rgb
+from paintscan_dask.kernels.photometric_stereo import luminance, luminance_weights, photometric_stereo
+from paintscan_dask.stages.normals import normals_dask
 
 AZIMUTHS = [0, 90, 180, 270, 45, 135, 315, 225]  # the columns of Eq. 10
 
@@ -164,10 +165,6 @@ def test_luminance_weights_read_a_flat_grey_as_its_reflectance():
     rho = (H @ grey).reshape(2, 3)
     w = luminance_weights(H)
     np.testing.assert_allclose(np.sum(w * rho, axis=1), 0.4, rtol=1e-9)
-    six = luminance_weights(H, method="six_band")
-    assert np.sum(six * rho) == pytest.approx(0.4, rel=1e-9)
-    with pytest.raises(ValueError, match="per_lamp"):
-        luminance_weights(H, method="v-lambda")
 
 
 def test_nan_observations_are_invalid_and_inputs_are_checked():
@@ -219,7 +216,7 @@ def test_metrics_and_the_fig_9_colour_map():
 
 
 def test_closed_form_3x3_eigen_and_solve_match_lapack():
-    from paintscan_dask.normals import _eigenvalues3, _null_vector3, _solve3
+    from paintscan_dask.kernels.photometric_stereo import _eigenvalues3, _null_vector3, _solve3
     rng = np.random.default_rng(11)
     X = rng.normal(size=(2000, 3, 3))
     S = X @ X.transpose(0, 2, 1)

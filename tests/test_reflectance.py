@@ -6,8 +6,9 @@ import dask.array as da
 import numpy as np
 import pytest
 
-from paintscan_dask import reflectance as rf
-from paintscan_dask import wiener
+from paintscan_dask.kernels import estimation, shading
+from paintscan_dask.kernels import local_wiener as local
+from paintscan_dask.stages import reflectance as stage
 from paintscan_dask.evaluation import spectro
 from paintscan_dask.model.colour import delta_e2000, rmse
 from paintscan_dask.model.conventions import WAVELENGTHS, painting_light_vector
@@ -44,7 +45,7 @@ def lights(incidence=45.0, lamp_azimuths=(0.0, 0.0)):
 def stack_from_rho(rho, normal=None, incidence=45.0):
     """Lambertian observations (D, 2, 3, y, x) of band values rho (6, y, x) under the 8 directions."""
     light = lights(incidence)
-    shade = rf.shading_factors(normal, light, incidence)  # (D, 2, y, x) or (D, 2, 1, 1)
+    shade = shading.shading_factors(normal, light, incidence)  # (D, 2, y, x) or (D, 2, 1, 1)
     obs = rho.reshape(2, 3, *rho.shape[1:])[None] * shade[:, :, None]
     obs = np.broadcast_to(obs, (len(DIRECTIONS), 2, 3, *rho.shape[1:])).copy()
     valid = np.broadcast_to(shade > 0, (len(DIRECTIONS), 2, *rho.shape[1:])).copy()
@@ -57,7 +58,7 @@ def test_flat_surface_is_the_plain_direction_average():
     rng = np.random.default_rng(0)
     aligned = rng.uniform(0.5, 1.5, (8, 2, 3, 4, 5))
     valid = np.ones((8, 2, 4, 5), bool)
-    rho, count = rf.combine_observations(aligned, valid, None, lights(), 45.0)
+    rho, count = shading.combine_observations(aligned, valid, None, lights(), 45.0)
     assert rho.shape == (6, 4, 5) and count.shape == (2, 4, 5)
     np.testing.assert_allclose(rho, aligned.mean(axis=0).reshape(6, 4, 5))
     np.testing.assert_array_equal(count, 8)
@@ -70,7 +71,7 @@ def test_shading_correction_makes_a_tilted_surface_read_as_the_flat_one(tilt):
     normal = (n / np.linalg.norm(n)).reshape(3, 1, 1)
     aligned, valid, light = stack_from_rho(rho, normal)
     assert not np.allclose(aligned.mean(axis=0).reshape(6, 1, 1), rho)  # the paper's average is off
-    combined, count = rf.combine_observations(aligned, valid, normal, light, 45.0)
+    combined, count = shading.combine_observations(aligned, valid, normal, light, 45.0)
     np.testing.assert_allclose(combined, rho, rtol=1e-12)
     assert np.all(count < 8)
 
@@ -82,24 +83,24 @@ def test_weakly_lit_and_invalid_and_uncovered_observations_are_dropped():
     valid[0, 0, 0, 0] = False
     aligned[1, 0, 1, 0, 1] = np.nan  # uncovered, though marked valid
     valid[:, 1, 0, 2] = False  # no blue observation at all
-    rho, count = rf.combine_observations(aligned, valid, None, lights(), 45.0)
+    rho, count = shading.combine_observations(aligned, valid, None, lights(), 45.0)
     np.testing.assert_allclose(rho[:3, 0, :2], 1.0)
     assert count[0, 0, 0] == 7 and count[0, 0, 1] == 7
     assert np.all(np.isnan(rho[3:, 0, 2])) and count[1, 0, 2] == 0
     # a normal tilted so far from a lamp that n.l / cos i < MIN_SHADING: those observations go
     n = np.array([0.9, 0.0, 0.436])
     normal = np.broadcast_to((n / np.linalg.norm(n))[:, None, None], (3, 1, 3))
-    shade = rf.shading_factors(normal, lights(), 45.0)
-    _, count = rf.combine_observations(np.ones((8, 2, 3, 1, 3)), np.ones((8, 2, 1, 3), bool), normal, lights(), 45.0)
-    np.testing.assert_allclose(count[0, 0, 0], np.sum(np.where(shade[:, 0, 0, 0] >= rf.MIN_SHADING,
+    shade = shading.shading_factors(normal, lights(), 45.0)
+    _, count = shading.combine_observations(np.ones((8, 2, 3, 1, 3)), np.ones((8, 2, 1, 3), bool), normal, lights(), 45.0)
+    np.testing.assert_allclose(count[0, 0, 0], np.sum(np.where(shade[:, 0, 0, 0] >= shading.MIN_SHADING,
                                                                shade[:, 0, 0, 0], 0) ** 2))
 
 
 def test_shape_errors_name_the_argument():
     with pytest.raises(PaintscanError, match="valid"):
-        rf.combine_observations(np.ones((8, 2, 3, 2, 2)), np.ones((8, 2, 2, 3), bool), None, lights())
+        shading.combine_observations(np.ones((8, 2, 3, 2, 2)), np.ones((8, 2, 2, 3), bool), None, lights())
     with pytest.raises(PaintscanError, match="light"):
-        rf.combine_observations(np.ones((8, 2, 3, 2, 2)), np.ones((8, 2, 2, 2), bool), None, lights()[:4])
+        shading.combine_observations(np.ones((8, 2, 3, 2, 2)), np.ones((8, 2, 2, 2), bool), None, lights()[:4])
 
 
 # ------------------------------------------------------------------ noise_variance
@@ -113,7 +114,7 @@ def test_noise_variance_recovers_the_simulated_noise():
     aligned, valid, light = stack_from_rho(rho, normal)
     aligned += sigma.reshape(1, 2, 3, 1, 1) * rng.standard_normal(aligned.shape)
     valid[rng.uniform(size=valid.shape) < 0.3] = False  # a mix of counts per pixel
-    est = rf.noise_variance(aligned, valid, normal, light, 45.0)
+    est = shading.noise_variance(aligned, valid, normal, light, 45.0)
     np.testing.assert_allclose(np.sqrt(est), sigma, rtol=0.05)
 
 
@@ -121,7 +122,7 @@ def test_noise_variance_without_repeats_is_nan():
     aligned = np.ones((8, 2, 3, 2, 2))
     valid = np.zeros((8, 2, 2, 2), bool)
     valid[0] = True
-    assert np.all(np.isnan(rf.noise_variance(aligned, valid, None, lights())))
+    assert np.all(np.isnan(shading.noise_variance(aligned, valid, None, lights())))
 
 
 def test_prior_dof_recovers_the_spread_of_pixel_variances():
@@ -131,16 +132,16 @@ def test_prior_dof_recovers_the_spread_of_pixel_variances():
     dof = rng.integers(1, 16, (2, 40000)).astype(float)
     true_var = 0.01 * 4.0 / rng.chisquare(4.0, dof.shape)
     s2 = true_var * rng.chisquare(dof) / dof
-    np.testing.assert_allclose(rf.prior_dof_of(s2, dof), 4.0, rtol=0.15)
+    np.testing.assert_allclose(shading.prior_dof_of(s2, dof), 4.0, rtol=0.15)
     alike = 0.01 * rng.chisquare(dof) / dof
-    assert np.all(rf.prior_dof_of(alike, dof) > 50)
+    assert np.all(shading.prior_dof_of(alike, dof) > 50)
 
 
 def test_noise_dof_refuses_what_is_not_a_positive_number(H, small_prior):
     _, aligned, valid, normal, light = scene(H)
     for bad in ("many", 0.0, [1.0, 2.0]):
         with pytest.raises(PaintscanError, match="noise_dof"):
-            rf.reflectance(aligned, valid, normal, light, H, prior=small_prior, noise=1e-4, noise_dof=bad)
+            stage.reflectance(aligned, valid, normal, light, H, prior=small_prior, noise=1e-4, noise_dof=bad)
 
 
 def test_moderated_count_lowers_only_the_pixels_whose_observations_disagree():
@@ -150,13 +151,13 @@ def test_moderated_count_lowers_only_the_pixels_whose_observations_disagree():
     aligned, valid, light = stack_from_rho(rho)
     aligned += sigma * rng.standard_normal(aligned.shape)
     aligned[0, 0, :, 0, 1] *= 1.5  # one observation of lamp 0 off by half, at pixel (0, 1)
-    obs, use, fit, count = rf._shading_fit(aligned, valid, None, light, 45.0, rf.MIN_SHADING)
-    ss, dof = rf._residual_sums(obs, use, fit, count)
-    moderated = rf.moderated_count(count, ss, dof, np.full(6, sigma**2), np.full(6, 2.0))
+    obs, use, fit, count = shading._shading_fit(aligned, valid, None, light, 45.0, shading.MIN_SHADING)
+    ss, dof = shading._residual_sums(obs, use, fit, count)
+    moderated = shading.moderated_count(count, ss, dof, np.full(6, sigma**2), np.full(6, 2.0))
     assert moderated[0, 0, 1] < 0.05 * count[0, 0, 1]  # the spoiled lamp counts for little there
     np.testing.assert_allclose(moderated[1], count[1], rtol=0.6)  # lamp 1 and the clean pixel:
     np.testing.assert_allclose(moderated[0, 0, 0], count[0, 0, 0], rtol=0.6)  # noise-sized spread
-    unchanged = rf.moderated_count(count, ss, dof, np.full(6, sigma**2), np.full(6, np.inf))
+    unchanged = shading.moderated_count(count, ss, dof, np.full(6, sigma**2), np.full(6, np.inf))
     np.testing.assert_array_equal(unchanged, count)
 
 
@@ -165,35 +166,35 @@ def test_moderated_count_lowers_only_the_pixels_whose_observations_disagree():
 def test_wiener_without_noise_reproduces_rho_exactly(H, small_prior):
     rng = np.random.default_rng(2)
     rho = rng.uniform(0.2, 1.0, (6, 5)) * H.sum(axis=1)[:, None]
-    s = wiener.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=0.0)
+    s = estimation.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=0.0)
     np.testing.assert_allclose(H @ s, rho, rtol=1e-9)
 
 
-@pytest.mark.parametrize("method", list(wiener.METHODS))
+@pytest.mark.parametrize("method", list(estimation.METHODS))
 def test_a_spectrum_in_the_span_of_the_prior_is_recovered(H, method):
     basis = reflectance_set("cie1995-tcs")[:4]
     prior = Prior(basis, name="four")
     s_true = np.array([0.3, 0.2, 0.3, 0.2]) @ basis  # convex: in the span and the affine hull
-    s = wiener.estimate_reflectance(H @ s_true, H, method=method, prior=prior, noise=1e-10)
+    s = estimation.estimate_reflectance(H @ s_true, H, method=method, prior=prior, noise=1e-10)
     np.testing.assert_allclose(s, s_true, atol=1e-4)
 
 
-@pytest.mark.parametrize("method", list(wiener.METHODS))
+@pytest.mark.parametrize("method", list(estimation.METHODS))
 def test_measured_spectra_are_estimated_closely_through_the_scanner(H, small_prior, method):
     truth = reflectance_set("nist-cqs")  # not in the prior
-    s = wiener.estimate_reflectance((truth @ H.T).T, H, method=method, prior=small_prior, noise=1e-6)
+    s = estimation.estimate_reflectance((truth @ H.T).T, H, method=method, prior=small_prior, noise=1e-6)
     assert np.sqrt(np.mean((s.T - truth) ** 2, axis=1)).mean() < 0.06
 
 
-@pytest.mark.parametrize("method", list(wiener.METHODS))
+@pytest.mark.parametrize("method", list(estimation.METHODS))
 def test_nan_in_nan_out_dtype_and_dims_kept(H, small_prior, method):
     rho = np.tile((reflectance_set("nist-cqs")[:6] @ H.T).T[:, :, None], (1, 1, 2)).astype(np.float32)
     rho[:, 1, 1] = np.nan
-    s = wiener.estimate_reflectance(rho, H, method=method, prior=small_prior, noise=1e-4)
+    s = estimation.estimate_reflectance(rho, H, method=method, prior=small_prior, noise=1e-4)
     assert s.shape == (N_WL, 6, 2) and s.dtype == np.float32
     assert np.all(np.isnan(s[:, 1, 1]))
     assert np.isfinite(np.delete(s.reshape(N_WL, -1), 3, axis=1)).all()
-    s64 = wiener.estimate_reflectance(rho.astype(np.float64), H, method=method, prior=small_prior, noise=1e-4)
+    s64 = estimation.estimate_reflectance(rho.astype(np.float64), H, method=method, prior=small_prior, noise=1e-4)
     assert s64.dtype == np.float64
 
 
@@ -204,12 +205,12 @@ def test_lamp_fallback_uses_the_other_lamps_three_bands(H, small_prior, method):
     partial = rho.copy()
     partial[3:, 0] = np.nan  # no blue observation
     partial[:3, 1] = np.nan  # no white observation
-    s = wiener.estimate_reflectance(partial, H, method=method, prior=small_prior, noise=1e-4)
+    s = estimation.estimate_reflectance(partial, H, method=method, prior=small_prior, noise=1e-4)
     for pixel, bands in ((0, slice(0, 3)), (1, slice(3, 6))):
-        alone = wiener.estimate_reflectance(rho[bands, pixel], H[bands], method=method, prior=small_prior,
+        alone = estimation.estimate_reflectance(rho[bands, pixel], H[bands], method=method, prior=small_prior,
                                         noise=1e-4)
         np.testing.assert_allclose(s[:, pixel], alone, rtol=1e-7, atol=1e-9)
-    full = wiener.estimate_reflectance(rho[:, 2], H, method=method, prior=small_prior, noise=1e-4)
+    full = estimation.estimate_reflectance(rho[:, 2], H, method=method, prior=small_prior, noise=1e-4)
     np.testing.assert_allclose(s[:, 2], full, rtol=1e-7, atol=1e-9)
 
 
@@ -218,7 +219,7 @@ def test_plain_wiener_matches_eq6_written_out(H, small_prior):
     sigma2 = np.array([1e-3, 2e-3, 1e-3, 5e-4, 1e-3, 3e-3])
     C = small_prior.correlation
     expected = C @ H.T @ np.linalg.solve(H @ C @ H.T + np.diag(sigma2), rho)
-    s = wiener.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2)
+    s = estimation.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2)
     np.testing.assert_allclose(s, expected, rtol=1e-10)
 
 
@@ -226,41 +227,42 @@ def test_count_divides_the_noise(H, small_prior):
     rho = (reflectance_set("nist-cqs")[:2] @ H.T).T
     sigma2 = np.full(6, 0.05)
     count = np.array([[8.0, 3.0], [5.0, 1.0]])
-    s = wiener.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2, count=count)
+    s = estimation.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2, count=count)
     for p in range(2):
         per_band = sigma2 / np.repeat(count[:, p], 3)
-        alone = wiener.estimate_reflectance(rho[:, p], H, method="wiener", prior=small_prior, noise=per_band)
+        alone = estimation.estimate_reflectance(rho[:, p], H, method="wiener", prior=small_prior, noise=per_band)
         np.testing.assert_allclose(s[:, p], alone, rtol=1e-10)
     # count 0 for a lamp is the fallback to the other lamp
-    s0 = wiener.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2,
+    s0 = estimation.estimate_reflectance(rho, H, method="wiener", prior=small_prior, noise=sigma2,
                                  count=np.array([[8.0, 8.0], [0.0, 8.0]]))
-    alone = wiener.estimate_reflectance(rho[:3, 0], H[:3], method="wiener", prior=small_prior, noise=sigma2[:3] / 8)
+    alone = estimation.estimate_reflectance(rho[:3, 0], H[:3], method="wiener", prior=small_prior, noise=sigma2[:3] / 8)
     np.testing.assert_allclose(s0[:, 0], alone, rtol=1e-10)
 
 
 def test_bounded_methods_stay_in_0_1(H, small_prior):
     rho = np.array([[3.0, 0.01, 2.0, 0.0, 4.0, 0.2]]).T * H.sum(axis=1)[:, None] / 3
     for method in ("wiener-bounded", "centred-wiener-bounded", "adaptive-wiener-bounded", "local-wiener-bounded"):
-        s = wiener.estimate_reflectance(rho, H, method=method, prior=small_prior, noise=1e-4)
+        s = estimation.estimate_reflectance(rho, H, method=method, prior=small_prior, noise=1e-4)
         assert s.min() >= 0 and s.max() <= 1
 
 
 def test_registry_refuses_an_unknown_method_listing_the_valid_ones(H):
-    with pytest.raises(PaintscanError, match="unknown reflectance method 'wienner'.*wiener.*adaptive-wiener"):
-        wiener.estimate_reflectance(np.ones(6), H, method="wienner", noise=0.0)
+    with pytest.raises(PaintscanError,
+                       match="reflectance method 'wienner': choose one of 'wiener'.*'adaptive-wiener'"):
+        estimation.estimate_reflectance(np.ones(6), H, method="wienner", noise=0.0)
 
 
 def test_bad_noise_and_shapes_are_refused(H):
     with pytest.raises(PaintscanError, match="noise"):
-        wiener.estimate_reflectance(np.ones(6), H, noise=None)
+        estimation.estimate_reflectance(np.ones(6), H, noise=None)
     with pytest.raises(PaintscanError, match="noise"):
-        wiener.estimate_reflectance(np.ones(6), H, noise=-1.0)
+        estimation.estimate_reflectance(np.ones(6), H, noise=-1.0)
     with pytest.raises(PaintscanError, match="noise"):
-        wiener.estimate_reflectance(np.ones(6), H, noise=np.ones(4))
+        estimation.estimate_reflectance(np.ones(6), H, noise=np.ones(4))
     with pytest.raises(PaintscanError, match="H must be"):
-        wiener.estimate_reflectance(np.ones(5), H, noise=0.0)
+        estimation.estimate_reflectance(np.ones(5), H, noise=0.0)
     with pytest.raises(TypeError):
-        wiener.estimate_reflectance(np.ones(6), H, noise=0.0, sigma=3)
+        estimation.estimate_reflectance(np.ones(6), H, noise=0.0, sigma=3)
 
 
 # ------------------------------------------------------------------ priors
@@ -316,14 +318,14 @@ def scene(H, rows=13, cols=11, seed=3):
 @pytest.mark.parametrize("method", ["wiener", "adaptive-wiener-bounded", "local-wiener-bounded"])
 def test_chunked_equals_unchunked_and_dims(H, small_prior, method):
     truth, aligned, valid, normal, light = scene(H)
-    noise = rf.noise_variance(aligned, valid, normal, light, 45.0)
-    dof = rf.prior_dof_of(*rf.residual_variances(aligned, valid, normal, light, 45.0))
+    noise = shading.noise_variance(aligned, valid, normal, light, 45.0)
+    dof = shading.prior_dof_of(*shading.residual_variances(aligned, valid, normal, light, 45.0))
     # the dask layer builds local-wiener's metric for a pixel seen in all 8 directions, whatever the tile
-    whole = rf.reflectance_kernel(aligned, valid, normal, light, H, method=method, prior=small_prior, noise=noise,
+    whole = shading.reflectance_kernel(aligned, valid, normal, light, H, method=method, prior=small_prior, noise=noise,
                                   noise_dof=dof, metric_noise=noise / 8)
     cube = da.from_array(aligned, chunks=(8, 2, 3, (5, 8), (4, 4, 3)))
     valid_lazy = da.from_array(valid, chunks=(8, 2, 7, 6))  # other chunks: rechunked to the cube's
-    lazy = rf.reflectance(cube, valid_lazy, normal, light, H, method=method, prior=small_prior, noise=noise,
+    lazy = stage.reflectance(cube, valid_lazy, normal, light, H, method=method, prior=small_prior, noise=noise,
                           noise_dof=dof)
     assert lazy.dtype == np.float32 and lazy.shape == (N_WL, 13, 11)
     assert lazy.chunks == ((N_WL,), (5, 8), (4, 4, 3))
@@ -335,7 +337,7 @@ def test_chunked_equals_unchunked_and_dims(H, small_prior, method):
     assert np.all(np.isnan(out[:, 1, 1])) and np.isfinite(out[:, 0, 0]).all()
     err = np.sqrt(np.mean((out - truth) ** 2, axis=0))
     assert np.nanmean(err) < 0.06
-    again = rf.reflectance(cube, valid_lazy, normal, light, H, method=method, prior=small_prior, noise=noise,
+    again = stage.reflectance(cube, valid_lazy, normal, light, H, method=method, prior=small_prior, noise=noise,
                            noise_dof=dof)
     assert again.name == lazy.name
 
@@ -343,30 +345,30 @@ def test_chunked_equals_unchunked_and_dims(H, small_prior, method):
 def test_dask_layer_measures_the_noise_when_not_given(H, small_prior):
     _, aligned, valid, normal, light = scene(H)
     cube = da.from_array(aligned, chunks=(8, 2, 3, 7, 6))
-    lazy = rf.reflectance(cube, valid, normal, light, H, method="wiener", prior=small_prior)
-    direct = rf.noise_model_dask(cube, valid, normal, light, 45.0, max_blocks=100).variance
-    np.testing.assert_allclose(direct, rf.noise_variance(aligned, valid, normal, light, 45.0), rtol=0.3)
+    lazy = stage.reflectance(cube, valid, normal, light, H, method="wiener", prior=small_prior)
+    direct = stage.noise_model_dask(cube, valid, normal, light, 45.0, max_blocks=100).variance
+    np.testing.assert_allclose(direct, shading.noise_variance(aligned, valid, normal, light, 45.0), rtol=0.3)
     assert lazy.compute().shape == (N_WL, 13, 11)
 
 
 def test_dask_layer_refuses_split_stacks_and_unknown_methods(H):
     _, aligned, valid, normal, light = scene(H)
     with pytest.raises(PaintscanError, match="one chunk"):
-        rf.reflectance(da.from_array(aligned, chunks=(4, 2, 3, 7, 6)), valid, normal, light, H, noise=0.0)
+        stage.reflectance(da.from_array(aligned, chunks=(4, 2, 3, 7, 6)), valid, normal, light, H, noise=0.0)
     with pytest.raises(PaintscanError, match="choose one of"):
-        rf.reflectance(aligned, valid, normal, light, H, noise=0.0, method="best")
+        stage.reflectance(aligned, valid, normal, light, H, noise=0.0, method="best")
 
 
 def test_rgb_preview_chunked_equals_kernel():
     rng = np.random.default_rng(4)
     refl = rng.uniform(0, 1, (N_WL, 9, 10)).astype(np.float32)
     refl[:, 2, 3] = np.nan
-    lazy = rf.rgb_preview(da.from_array(refl, chunks=(N_WL, (4, 5), (6, 4))))
+    lazy = stage.rgb_preview(da.from_array(refl, chunks=(N_WL, (4, 5), (6, 4))))
     assert lazy.dtype == np.uint8 and lazy.shape == (9, 10, 3) and lazy.chunks == ((4, 5), (6, 4), (3,))
     from paintscan_dask.model.colour import srgb_preview_kernel
 
     np.testing.assert_array_equal(lazy.compute(), srgb_preview_kernel(refl))
-    white = rf.rgb_preview(da.ones((N_WL, 2, 2), chunks=(N_WL, 1, 2))).compute()
+    white = stage.rgb_preview(da.ones((N_WL, 2, 2), chunks=(N_WL, 1, 2))).compute()
     assert np.all(white == 255)
 
 
@@ -407,7 +409,7 @@ def test_noise_variance_with_lamps_of_different_coverage():
     aligned, valid, light = stack_from_rho(rho)
     aligned += 0.01 * rng.standard_normal(aligned.shape)
     valid[:, 1, :20] = False  # the blue lamp covers a third of the tile
-    est = rf.noise_variance(aligned, valid, None, light)
+    est = shading.noise_variance(aligned, valid, None, light)
     np.testing.assert_allclose(np.sqrt(est), 0.01, rtol=0.1)
 
 
@@ -434,25 +436,25 @@ def _scores(H, held_out, method):
     sets, noise = held_out
     out = {}
     for name, (rho, truth) in sets.items():
-        s = wiener.estimate_reflectance(rho, H, method=method, noise=noise).T
+        s = estimation.estimate_reflectance(rho, H, method=method, noise=noise).T
         out[name] = (rmse(s, truth).mean(), delta_e2000(s, truth).mean())
     return out
 
 
-# thresholds that the previous default (adaptive-wiener-bounded: 0.0242 / 0.667 and 0.0194 / 0.680)
-# also met and the paper's plain Wiener estimate (0.0301 / 0.897 and 0.0235 / 0.840) does not
+# thresholds that adaptive-wiener-bounded (0.0242 / 0.667 and 0.0194 / 0.680)
+# also meets and the paper's plain Wiener estimate (0.0301 / 0.897 and 0.0235 / 0.840) does not
 HELD_OUT_LIMITS = {"measured": (0.0255, 0.72), "km": (0.0205, 0.72)}
 
 
-@pytest.mark.parametrize("method", [wiener.DEFAULT_METHOD, "adaptive-wiener-bounded"])
+@pytest.mark.parametrize("method", [estimation.DEFAULT_METHOD, "adaptive-wiener-bounded"])
 def test_default_accuracy_on_paints_the_prior_never_saw(H, held_out, method):
     for name, (e, de) in _scores(H, held_out, method).items():
         limit_rmse, limit_de = HELD_OUT_LIMITS[name]
         assert e < limit_rmse and de < limit_de, (name, e, de)
 
 
-def test_default_is_no_less_accurate_than_the_previous_default(H, held_out):
-    new = _scores(H, held_out, wiener.DEFAULT_METHOD)
+def test_default_is_no_less_accurate_than_adaptive_wiener(H, held_out):
+    new = _scores(H, held_out, estimation.DEFAULT_METHOD)
     old = _scores(H, held_out, "adaptive-wiener-bounded")
     for name in new:
         assert new[name][0] <= old[name][0] + 2e-4 and new[name][1] <= old[name][1] + 0.01, (name, new, old)
@@ -468,7 +470,7 @@ def test_plain_wiener_misses_the_held_out_limits(H, held_out):
 def _local_reference(rho, H, prior, noise):
     """local-wiener written out per pixel in float64 from the index's cells (no batching, no float32)."""
     observed = np.ones(H.shape[0], bool)
-    ix = wiener._local_index(prior, H, observed, np.median(noise, axis=0))
+    ix = local._local_index(prior, H, observed, np.median(noise, axis=0))
     Z = (prior.samples @ H.T) @ ix.L
     C = prior.correlation
     out = []
@@ -479,7 +481,7 @@ def _local_reference(rho, H, prior, noise):
         d2 = ((Z[cand] - z) ** 2).sum(axis=1)
         w = np.maximum(np.expm1((ix.radius2[c] + ((z - ix.centres[c]) ** 2).sum() - d2) / (2 * ix.width2[c])), 0)
         S = prior.samples[cand]
-        M = wiener.LOCAL_BLEND * (S.T * w) @ S / w.sum() + (1 - wiener.LOCAL_BLEND) * C
+        M = local.LOCAL_BLEND * (S.T * w) @ S / w.sum() + (1 - local.LOCAL_BLEND) * C
         out.append(M @ H.T @ np.linalg.solve(H @ M @ H.T + np.diag(nz), r))
     return np.array(out)
 
@@ -490,7 +492,7 @@ def test_local_wiener_matches_its_definition_written_out(H):
     truth = km_mix(*reflectance_set("colorchecker")[rng.integers(0, 24, (2, 40))], rng.uniform(0, 1, (40, 1)))
     sigma2 = (0.003 * 0.9 * H.sum(axis=1)) ** 2 / rng.uniform(2, 8, (40, 1))  # per-pixel noise, as from counts
     rho = truth @ H.T + np.sqrt(sigma2) * rng.standard_normal((40, 6))
-    fast = wiener.local_wiener(rho, H, prior, sigma2)
+    fast = local.local_wiener(rho, H, prior, sigma2)
     np.testing.assert_allclose(fast, _local_reference(rho, H, prior, sigma2), atol=2e-5)
 
 
@@ -501,13 +503,13 @@ def test_local_wiener_is_per_pixel_whatever_the_batch(H, small_prior, monkeypatc
     truth = km_mix(*reflectance_set("nist-cqs")[rng.integers(0, 15, (2, 3000))], rng.uniform(0, 1, (3000, 1)))
     rho = truth @ H.T
     noise = np.full_like(rho, 1e-4)
-    whole = wiener.local_wiener(rho, H, small_prior, noise)
+    whole = local.local_wiener(rho, H, small_prior, noise)
     perm = rng.permutation(len(rho))
-    assert_equal_to_rounding(wiener.local_wiener(rho[perm], H, small_prior, noise), whole[perm])
+    assert_equal_to_rounding(local.local_wiener(rho[perm], H, small_prior, noise), whole[perm])
     for rows in (slice(0, 7), slice(5, 6)):  # a few pixels, one pixel
-        assert_equal_to_rounding(wiener.local_wiener(rho[rows], H, small_prior, noise[rows]), whole[rows])
-    monkeypatch.setattr(wiener, "_CHUNK", 256)  # cells split across chunks
-    assert_equal_to_rounding(wiener.local_wiener(rho, H, small_prior, noise), whole)
+        assert_equal_to_rounding(local.local_wiener(rho[rows], H, small_prior, noise[rows]), whole[rows])
+    monkeypatch.setattr(local, "_CHUNK", 256)  # cells split across chunks
+    assert_equal_to_rounding(local.local_wiener(rho, H, small_prior, noise), whole)
 
 
 def test_local_wiener_far_from_the_prior_stays_finite(H):
@@ -515,18 +517,18 @@ def test_local_wiener_far_from_the_prior_stays_finite(H):
     rho = reflectance_set("colorchecker")[:4] @ H.T
     odd = np.vstack([rho, rho[0] * [300, 0.01, 5, 0.2, 400, 1], -30 * rho[1]])  # far from every sample
     noise = np.full_like(odd, 1e-4)
-    s = wiener.local_wiener(odd, H, prior, noise)
+    s = local.local_wiener(odd, H, prior, noise)
     assert np.isfinite(s).all()
-    assert_equal_to_rounding(s[:4], wiener.local_wiener(rho, H, prior, noise[:4]))
+    assert_equal_to_rounding(s[:4], local.local_wiener(rho, H, prior, noise[:4]))
 
 
 def test_dask_layer_shares_local_wiener_cells_between_tiles(H, small_prior):
     """One set of cells per band pattern for the whole painting, not one per tile's noise statistics."""
     _, aligned, valid, normal, light = scene(H)
-    noise = rf.noise_variance(aligned, valid, normal, light, 45.0)
+    noise = shading.noise_variance(aligned, valid, normal, light, 45.0)
     prior = Prior(small_prior.samples, name="fresh")  # an empty cache
     cube = da.from_array(aligned, chunks=(8, 2, 3, 3, 3))  # 5 x 4 tiles with different mixes of counts
-    rf.reflectance(cube, valid, normal, light, H, method="local-wiener-bounded", prior=prior,
+    stage.reflectance(cube, valid, normal, light, H, method="local-wiener-bounded", prior=prior,
                    noise=noise).compute(scheduler="threads")
     patterns = {k[2] for k in prior._cache if k[0] == "local"}
     assert len(patterns) == 2  # all six bands, and the white lamp's alone (pixel 0, 0)

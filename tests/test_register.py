@@ -8,9 +8,10 @@ import xarray as xr
 import zarr
 from scipy import ndimage
 
+from paintscan_dask.evaluation.metrics import reprojection_error
+from paintscan_dask.kernels.registration import chromaticity, fit_affine, lk_translation, prepare_features
 from paintscan_dask.model.conventions import affine_rotation_deg, placement_affine
-from paintscan_dask.register import (chromaticity, fit_affine, lk_translation, prepare_features, register_archive,
-                                     reprojection_error)
+from paintscan_dask.stages.register import register_archive
 
 
 def colour_field(size, seed):
@@ -109,15 +110,15 @@ def test_fit_affine_rejects_outliers():
         expected[:6] = expected[7] = False
         np.testing.assert_array_equal(inliers, expected)
         assert reprojection_error(affine, truth, src).max() < 0.03
-    with pytest.raises(ValueError, match="rigid, similarity, affine"):
+    with pytest.raises(ValueError, match="choose one of 'rigid', 'similarity', 'affine'"):
         fit_affine(src, dst, model="projective")
 
 
 def test_simulated_scan_set_end_to_end(tmp_path):
     """N = 384, both lamps opposite, +-3 degrees and +-2 mm: registration, warp and selection.
 
-    The bounds are those of the issue (mean <= 0.15 px, max <= 0.5 px), unrelaxed: at small
-    N the painting (238 px) holds fewer tiles (tile_px=64 here), which still suffices.
+    The bounds (mean <= 0.15 px, max <= 0.5 px) hold at small N too: the painting (238 px)
+    holds fewer tiles (tile_px=64 here), which still suffices.
     """
     from paintscan_dask.pipeline import Workflow, run
     from paintscan_dask.io.scanset import load_scanset
@@ -139,7 +140,7 @@ def test_simulated_scan_set_end_to_end(tmp_path):
         assert {"units", "long_name"} <= set(ds[name].attrs)
     np.testing.assert_allclose(np.linalg.norm(ds["light"].values, axis=-1), 1.0)
     warp.run(scanset, archive, chunk=128)
-    select.run(scanset, archive, chunk=128)
+    select.run(scanset, archive)
     ds = xr.open_zarr(archive)
     assert ds["aligned"].dims == ("direction", "lamp", "channel", "y", "x")
     assert ds["aligned"].encoding["chunks"] == (8, 2, 3, 128, 128)
@@ -151,7 +152,7 @@ def test_simulated_scan_set_end_to_end(tmp_path):
 
 
 def test_default_tiles_grow_with_the_scan():
-    from paintscan_dask.register import MIN_TILE_PX, default_tile_px
+    from paintscan_dask.stages.register import MIN_TILE_PX, default_tile_px
 
     assert default_tile_px(1024, 1024, 16) == MIN_TILE_PX
     assert default_tile_px(8192, 8192, 16) == 256

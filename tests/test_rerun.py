@@ -174,7 +174,7 @@ def test_a_bug_in_a_stage_is_one_line_with_the_run_log_exit_3(full_run, tmp_path
 
 def test_plan_says_why(full_run, tmp_path):
     records = archive_io.read_attrs(full_run.archive)["paintscan_stages"]
-    workflow = load_workflow("archive", overrides=["warp.chunk=131", "select.chunk=131", "ingest.chunk=131",
+    workflow = load_workflow("archive", overrides=["warp.chunk=131", "ingest.chunk=131",
                                                    "warp.dtype=float32"])
     steps = {step.stage: step for step in plan(workflow, records)}
     assert [s for s, step in steps.items() if step.action == "skip"] == ["ingest", "register"]

@@ -8,8 +8,9 @@ import pytest
 
 from paintscan_dask.model.conventions import light_vector
 from paintscan_dask.errors import PaintscanError
-from paintscan_dask.select import (METHODS, estimate_noise, lambertian_select, median_over_directions, ratio_select,
-                                   select_observations, valid_cube)
+from paintscan_dask.kernels.selection import (METHODS, estimate_noise, lambertian_select, median_over_directions,
+                                              ratio_select, select_observations)
+from paintscan_dask.stages.select import valid_cube
 
 DIRECTIONS = np.arange(0, 360, 45.0)
 
@@ -89,7 +90,7 @@ def test_nan_and_saturated_are_dropped():
 def test_unknown_method_and_parameter_refused():
     light = lights((0.0, 0.0))
     aligned = np.ones((8, 2, 3, 2, 2))
-    with pytest.raises(PaintscanError, match="valid methods: ratio, lambertian"):
+    with pytest.raises(PaintscanError, match="selection method 'median': choose one of 'ratio', 'lambertian'"):
         select_observations(aligned, light, method="median")
     with pytest.raises(PaintscanError, match="no parameter.*thresh.*it takes: threshold"):
         select_observations(aligned, light, method="ratio", thresh=2)
@@ -164,7 +165,7 @@ def test_consensus_keeps_the_clean_observations_where_two_highlights_pull_the_fi
 def test_fit_must_be_known():
     light = lights([0.0])
     aligned, _, _ = scene(light, shape=(4, 4))
-    with pytest.raises(ValueError, match="fit="):
+    with pytest.raises(ValueError, match="fit 'median': choose one of 'consensus', 'backward'"):
         lambertian_select(aligned, light, fit="median")
 
 

@@ -8,8 +8,8 @@ import zarr
 
 from paintscan_dask.model.conventions import WAVELENGTHS, placement_affine
 from paintscan_dask.model.instrument import response_matrix, white_signal
-from paintscan_dask.warp import (aligned_cube, coverage, saturated_cube, source_window, warp_block,
-                                 white_normalise)
+from paintscan_dask.kernels.resampling import coverage, source_window, warp_block, white_normalise
+from paintscan_dask.stages.warp import aligned_cube, saturated_cube
 
 RESPONSES = np.vstack([np.full(WAVELENGTHS.size, v) for v in (0.01, 0.02, 0.03, 0.015, 0.025, 0.035)])
 WHITE_REFLECTANCE = np.full(WAVELENGTHS.size, 0.9)
@@ -134,7 +134,7 @@ def test_saturation_is_carried_to_the_painting_frame(rotated_archive):
 
 def test_unknown_kernel_refused(rotated_archive):
     archive, _, _ = rotated_archive
-    with pytest.raises(ValueError, match="linear, cubic, quintic"):
+    with pytest.raises(ValueError, match="kernel 'nearest': choose one of 'linear', 'cubic', 'quintic'"):
         aligned_cube(archive, kernel="nearest")
 
 
@@ -145,24 +145,23 @@ def test_uncovered_block_is_all_nan():
 
 
 def test_warp_stage_stores_the_lazy_cubes_bit_for_bit_from_one_resampling(rotated_archive, monkeypatch):
-    from paintscan_dask import warp as warp_module
     from paintscan_dask.stages import warp as warp_stage
 
     archive, _, _ = rotated_archive
     calls = []
-    real = warp_module.warp_block
+    real = warp_stage.warp_block
 
     def counting(*args, **kwargs):
         calls.append(1)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(warp_module, "warp_block", counting)
+    monkeypatch.setattr(warp_stage, "warp_block", counting)
     warp_stage.run(None, archive, chunk=64)  # 200 x 170: 4 x 3 blocks, 2 directions
     assert len(calls) == 4 * 3 * 2  # each block resampled once, not once per variable
-    monkeypatch.setattr(warp_module, "warp_block", real)
+    monkeypatch.setattr(warp_stage, "warp_block", real)
     group = zarr.open_group(archive, mode="r")
     aligned, saturated = group["aligned"], group["saturated"]
-    assert aligned.dtype == np.float16 and saturated.dtype == bool  # warp.DEFAULT_DTYPE
+    assert aligned.dtype == np.float16 and saturated.dtype == bool  # stages.warp.DEFAULT_DTYPE
     assert aligned.chunks == (2, 2, 3, 64, 64) and saturated.chunks == (2, 2, 64, 64)
     np.testing.assert_array_equal(aligned[...], aligned_cube(archive, chunk=64).compute())
     np.testing.assert_array_equal(saturated[...], saturated_cube(archive, chunk=64).compute())

@@ -15,7 +15,6 @@ import xarray as xr
 from scipy import ndimage
 
 from paintscan_dask.chunking import with_halo_blocks
-from paintscan_dask.normals import angle_between_deg
 from paintscan_dask.evaluation.spectro import spectro_point_errors
 
 LID_PAINT = 0
@@ -61,10 +60,10 @@ def registration_errors(affine, true_affine, mask, *, step: int = 16) -> list[di
     """Reprojection error (px) per direction: mean and max over painting points on a grid."""
     sampled = np.asarray(mask[::step, ::step])
     rows, cols = np.nonzero(sampled)
-    points = np.column_stack([cols * step, rows * step, np.ones(rows.size)])
+    points = np.column_stack([cols * step, rows * step])
     out = []
     for estimate, truth in zip(np.asarray(affine), np.asarray(true_affine)):
-        error = np.linalg.norm(points @ estimate.T - points @ truth.T, axis=1)
+        error = reprojection_error(estimate, truth, points)
         out.append({"mean": float(error.mean()), "max": float(error.max())})
     return out
 
@@ -160,3 +159,20 @@ def height_error_um(height, truth, mask=None, *, remove_mean: bool = False) -> d
     a = np.abs(d)
     return {"mean": float(a.mean()), "max": float(a.max()), "rms": float(np.sqrt((d * d).mean())),
             "count": int(a.size)}
+
+
+def reprojection_error(estimated, true, points):
+    """Distances (px) between ``points`` (n, 2: reference (c, r)) mapped by two 2 x 3 affines."""
+    points = np.column_stack([np.asarray(points, dtype=np.float64), np.ones(len(points))])
+    return np.linalg.norm(points @ np.asarray(estimated).T - points @ np.asarray(true).T, axis=1)
+
+
+def angle_between_deg(n, t) -> np.ndarray:
+    """Angle (degrees) between vectors along axis 0 of ``n`` and ``t``; NaN where either is NaN.
+
+    atan2 of |n x t| and n.t keeps precision at small angles, where arccos of n.t loses it.
+    """
+    n = np.asarray(n, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    cross = np.linalg.norm(np.cross(n, t, axis=0), axis=0)
+    return np.degrees(np.arctan2(cross, np.sum(n * t, axis=0)))

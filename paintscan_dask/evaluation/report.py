@@ -19,7 +19,7 @@ from paintscan_dask.evaluation import metrics as evaluate
 from paintscan_dask.errors import ArchiveError
 
 PREVIEW_PX = 1024
-PAPER_TABLE1 = {  # the seed paper's Table 1, scanner column (REFERENCE section 6)
+PAPER_TABLE1 = {  # the seed paper's Table 1, scanner column (Tominaga et al., Table 1)
     "reflectance_rmse": 0.0275, "normal_mean_deg": 9.77, "normal_max_deg": 86.55, "normal_min_deg": 0.0017,
     "height_mean_um": 14.33, "height_max_um": 164.6,
 }
@@ -77,8 +77,8 @@ def _percent(share) -> str:
 
 
 def _sections(ds: xr.Dataset, truth: xr.Dataset | None) -> list[str]:
-    from paintscan_dask.height import plot_height
-    from paintscan_dask.normals import normal_map_rgb
+    from paintscan_dask.evaluation.height_figure import plot_height
+    from paintscan_dask.evaluation.normal_map import normal_map_rgb
     from paintscan_dask.evaluation.spectro import plot_spectro_points
 
     out = []

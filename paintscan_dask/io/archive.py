@@ -1,4 +1,4 @@
-"""The archive: one Zarr v3 store that plain ``xarray.open_zarr`` opens (REFERENCE section 5).
+"""The archive: one Zarr v3 store that plain ``xarray.open_zarr`` opens (docs/archive.md).
 
 This module owns the archive's layout: how variables are declared (a
 ``compute=False`` template written by xarray, so that any xarray reads them
@@ -143,13 +143,6 @@ def _jsonable(value):
 
 def now_iso() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-
-
-def is_archive(path) -> bool:
-    path = Path(path)
-    if not (path / "zarr.json").is_file():
-        return False
-    return read_attrs(path).get("paintscan_format") == ARCHIVE_FORMAT
 
 
 @contextmanager

@@ -1,4 +1,4 @@
-"""The scan set: ``scanset.yaml`` and the files it names (REFERENCE section 4).
+"""The scan set: ``scanset.yaml`` and the files it names (docs/scanset.md).
 
 ``load_scanset`` reads and checks everything before any work starts, so that a
 typo in the YAML or a damaged TIFF is reported in one line naming the file,

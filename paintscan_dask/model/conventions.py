@@ -1,6 +1,6 @@
 """The conventions every stage shares: axes, angles, units and grids.
 
-This is the one place that defines them (REFERENCE section 3); import from here
+This is the one place that defines them (docs/conventions.md); import from here
 rather than restating a sign.
 
 - Pixel (row r, column c) of the reference scan has its centre at

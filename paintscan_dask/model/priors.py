@@ -146,11 +146,6 @@ class Prior:
         return len(self.samples)
 
 
-def correlation_matrix(samples) -> np.ndarray:
-    """``C = E[s s^T]`` (61, 61) of samples (n, 61): the correlation matrix of Eq. 6."""
-    return Prior(samples).correlation
-
-
 def prior_from_sets(names, *, km_concentrations=DEFAULT_KM_CONCENTRATIONS) -> Prior:
     """A prior from measured sets of ``spectra.REFLECTANCE_SETS``, with their KM mixtures.
 

@@ -1,7 +1,7 @@
 """A synthetic six-band scan set with ground truth: a procedural painting, scanned physically.
 
 ``simulate_scanset`` writes a folder that follows the scan-set contract
-(REFERENCE section 4) plus ``truth.zarr``: the true height, normals, paint map,
+(docs/scanset.md) plus ``truth.zarr``: the true height, normals, paint map,
 paint spectra, poses and the shadow / highlight / saturation masks of every scan.
 """
 

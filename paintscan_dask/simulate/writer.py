@@ -1,4 +1,4 @@
-"""Write a simulated scan set (REFERENCE section 4) with its ground truth, tile by tile.
+"""Write a simulated scan set (docs/scanset.md) with its ground truth, tile by tile.
 
 Each direction is rendered one tile at a time in TIFF tile order; the geometry of
 a tile (height, normals, shadows) is computed once and feeds both lamps' TIFF

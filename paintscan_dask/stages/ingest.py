@@ -9,7 +9,7 @@ average of the N x N px square of the scan centred on scan pixel (N r, N c)
 (``bin_window``), read a window of about the same size at a time. The archive's
 pixel pitch is then N times the scan set's (root attribute ``pixel_pitch_mm``,
 with ``scan_pixel_pitch_mm`` and ``bin`` beside it), so that the convention
-``x = c * pitch`` (REFERENCE section 3) holds on the binned grid and every
+``x = c * pitch`` (docs/conventions.md) holds on the binned grid and every
 point given in mm (laser heights, spectro points) falls where it does at full
 resolution.
 """
@@ -210,7 +210,7 @@ def _strings(values) -> np.ndarray:
 
 
 def coordinates(scanset: ScanSet, bin: int = 1) -> dict:
-    """The archive's coordinates (REFERENCE section 5), on the grid of scan pixels binned by ``bin``."""
+    """The archive's coordinates (docs/archive.md), on the grid of scan pixels binned by ``bin``."""
     factor = check_bin(bin)
     rows, cols = (binned_length(n, factor) for n in scanset.shape)
     pitch = scanset.pixel_pitch_mm * factor

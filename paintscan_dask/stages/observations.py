@@ -48,7 +48,7 @@ def observations(archive, *, chunk: int | None = None) -> Observations:
     ``chunk`` is the painting-frame chunk of a lazily recomputed ``aligned``;
     by default that of ``valid``.
     """
-    from paintscan_dask.warp import aligned_cube
+    from paintscan_dask.stages.warp import aligned_cube
 
     group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
     valid = stored(group, "valid")

@@ -1,18 +1,206 @@
-"""Stage ``reflectance``: see ``run``."""
+"""Stage ``reflectance``: the spectral reflectance of every pixel and its sRGB preview, with dask.
+
+``reflectance`` maps ``kernels.shading.reflectance_kernel`` over a cube chunked (direction, lamp,
+channel, ty, tx), whole stacks per chunk; ``noise_model_dask`` measures sigma^2 and d0 of the
+painting on a few of its chunks; ``rgb_preview`` maps the sRGB preview over the estimate; ``run``
+is the pipeline's stage (docs/method.md, "reflectance").
+"""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import dask
+import dask.array as da
 import numpy as np
+import xarray as xr
+import zarr
+from dask.base import tokenize
+
 from paintscan_dask.chunking import stored_chunks
-from paintscan_dask.model.conventions import CHANNELS
-from paintscan_dask.model.priors import as_prior
-from paintscan_dask.parameters import Choice
-from paintscan_dask.parameters import Number
-from paintscan_dask.parameters import Numbers
-from paintscan_dask.reflectance import MIN_SHADING, noise_or_measured, reflectance, reflectance_attrs, rgb_preview
-from paintscan_dask.wiener import DEFAULT_METHOD
-from paintscan_dask.wiener import METHODS
-from paintscan_dask.wiener import check_method
+from paintscan_dask.errors import PaintscanError
+from paintscan_dask.io import archive as archive_io
+from paintscan_dask.io.blockstore import store_blocks
+from paintscan_dask.kernels.estimation import (DEFAULT_METHOD, METHODS, check_method, check_noise,
+                                               check_response_matrix)
+from paintscan_dask.kernels.shading import (MIN_SHADING, REFLECTANCE_DTYPE, noise_variance_of, prior_dof_of,
+                                            reflectance_kernel, residual_variances)
+from paintscan_dask.model.colour import RGB_DTYPE, srgb_preview_kernel
+from paintscan_dask.model.conventions import CHANNELS, DEFAULT_INCIDENCE_DEG, WAVELENGTHS
+from paintscan_dask.model.priors import Prior, as_prior
+from paintscan_dask.parameters import Choice, Number, Numbers
+from paintscan_dask.stages.observations import observations, stored
+
+
+def reflectance_attrs(method: str, prior: Prior, noise, noise_dof) -> dict:
+    """``units``, ``long_name`` and provenance attrs of the archive's ``reflectance`` variable."""
+    return {
+        "units": "1",
+        "long_name": "spectral reflectance factor",
+        "estimator": method,
+        "prior": prior.name,
+        "prior_samples": int(len(prior)),
+        "noise_variance": [float(v) for v in np.atleast_1d(noise)],
+        # d0 = inf (no moderation) as a string: JSON has no infinity
+        "noise_dof": [float(v) if np.isfinite(v) else "inf"
+                      for v in np.broadcast_to(np.asarray(noise_dof, dtype=np.float64), np.shape(np.atleast_1d(noise)))],
+    }
+
+
+def _spatial_chunks(aligned):
+    aligned = da.asarray(aligned)
+    if aligned.ndim != 5:
+        raise PaintscanError(f"aligned must be (direction, lamp, channel, y, x), got {aligned.shape}")
+    whole = [len(c) == 1 for c in aligned.chunks[:3]]
+    if not all(whole):
+        raise PaintscanError("aligned: direction, lamp and channel must each be one chunk "
+                             f"(whole stacks per chunk), got chunks {aligned.chunks[:3]}")
+    return aligned, aligned.chunks[3:]
+
+
+def _stack_inputs(aligned, valid, normal):
+    """aligned, valid[:, :, None] and normal[None, None] as 5-D dask arrays on aligned's spatial chunks."""
+    aligned, (ych, xch) = _spatial_chunks(aligned)
+    d, l, c, y, x = aligned.shape
+    valid = da.asarray(valid)
+    if valid.shape != (d, l, y, x):
+        raise PaintscanError(f"valid must be {(d, l, y, x)} to match aligned, got {valid.shape}")
+    valid = valid.rechunk((d, l, ych, xch))[:, :, None]
+    if normal is None:
+        normal = da.broadcast_to(da.from_array(np.array([0.0, 0.0, 1.0]))[:, None, None], (3, y, x))
+    normal = da.asarray(normal)
+    if normal.shape != (3, y, x):
+        raise PaintscanError(f"normal must be {(3, y, x)}, got {normal.shape}")
+    normal = normal.rechunk((3, ych, xch))[None, None]
+    return aligned, valid, normal, ych, xch
+
+
+class NoiseModel(NamedTuple):
+    """The noise of one observation, measured on a painting (``noise_model_dask``)."""
+
+    variance: np.ndarray
+    """sigma^2 per band (``noise_variance_of``)."""
+    dof: np.ndarray
+    """d0 per band (``prior_dof_of``): the weight of sigma^2 against a pixel's own spread."""
+
+
+def noise_model_dask(aligned, valid, normal=None, light=None, incidence_deg=DEFAULT_INCIDENCE_DEG, *,
+                     min_shading=MIN_SHADING, max_blocks=16) -> NoiseModel:
+    """sigma^2 and d0 of a dask cube from up to ``max_blocks`` evenly spread spatial chunks (computes).
+
+    Both from the residual variances of all pixels of the chosen chunks; a painting's noise
+    statistics do not need every pixel, and this keeps the pass to a few chunks.
+    """
+    aligned, valid, normal, ych, xch = _stack_inputs(aligned, valid, normal)
+    light = np.asarray(light, dtype=np.float64)
+    blocks = [(i, j) for i in range(len(ych)) for j in range(len(xch))]
+    pick = np.unique(np.linspace(0, len(blocks) - 1, min(max_blocks, len(blocks))).round().astype(int))
+
+    def part(a, v, n):
+        return residual_variances(a, v[:, :, 0], n[0, 0], light, incidence_deg, min_shading=min_shading)
+
+    tasks = []
+    for b in pick:
+        i, j = blocks[b]
+        tasks.append(dask.delayed(part)(aligned.blocks[:, :, :, i, j], valid.blocks[:, :, :, i, j],
+                                        normal.blocks[:, :, :, i, j]))
+    parts = dask.compute(*tasks)
+    s2, dof = (np.concatenate([p[k] for p in parts], axis=1) for k in range(2))
+    model = NoiseModel(noise_variance_of(s2, dof), prior_dof_of(s2, dof))
+    if not np.all(np.isfinite(model.variance)):
+        raise PaintscanError("noise: some band has no pixel with two usable observations in the sampled "
+                             "chunks; pass noise= (sigma^2 per band) explicitly")
+    return model
+
+
+def noise_or_measured(noise, noise_dof, aligned, valid, normal, light, incidence_deg, *, min_shading=MIN_SHADING):
+    """``noise`` and ``noise_dof`` as given, those that are None measured (``noise_model_dask``)."""
+    if noise is None or noise_dof is None:
+        measured = noise_model_dask(aligned, valid, normal, light, incidence_deg, min_shading=min_shading)
+        noise = measured.variance if noise is None else noise
+        noise_dof = measured.dof if noise_dof is None else noise_dof
+    return noise, noise_dof
+
+
+def reflectance(aligned, valid, normal, light, H, *, incidence_deg=DEFAULT_INCIDENCE_DEG,
+                method=DEFAULT_METHOD, prior=None, noise=None, noise_dof=None, min_shading=MIN_SHADING):
+    """Spectral reflectance (wavelength, y, x) float32 as a lazy dask array (the archive product).
+
+    Parameters
+    ----------
+    aligned : dask or numpy array (D, L, 3, y, x)
+        White-normalised observations, chunked (D, L, 3, ty, tx) (whole stacks per chunk).
+    valid : array (D, L, y, x) bool
+        Data selection; rechunked to aligned's spatial chunks.
+    normal : array (3, y, x) or None
+        Unit normals (photometric stereo); None for a flat painting.
+    light : array_like (D, L, 3)
+        Light vectors in the painting frame.
+    H : array_like (L*3, 61)
+        Response matrix (Eq. 5).
+    incidence_deg : float or array_like (L,)
+        Lamp incidence angles.
+    method : str
+        See ``estimation.estimate_reflectance``.
+    prior : Prior or array or None
+        Prior reflectances; None: ``priors.default_prior()``.
+    noise : float or array_like (L*3,) or None
+        sigma^2 per band of one observation; None: measured now with ``noise_model_dask``
+        (this computes a few chunks while the graph is built).
+    noise_dof : float or array_like (L*3,) or None
+        d0 of ``moderated_count`` (each pixel's noise moderated by its own residuals); None:
+        measured with ``noise_model_dask``; ``inf``: every pixel gets sigma^2.
+
+    Returns
+    -------
+    dask.array.Array (61, y, x) float32, chunks ((61,), ty, tx)
+    """
+    check_method(method)
+    aligned, valid, normal, ych, xch = _stack_inputs(aligned, valid, normal)
+    d, l, c = aligned.shape[:3]
+    light = np.asarray(light, dtype=np.float64)
+    if light.shape != (d, l, 3):
+        raise PaintscanError(f"light must be {(d, l, 3)}, got {light.shape}")
+    H = check_response_matrix(H, l * c)
+    noise, noise_dof = noise_or_measured(noise, noise_dof, aligned, valid[:, :, 0], normal[0, 0], light,
+                                         incidence_deg, min_shading=min_shading)
+    noise = check_noise(noise, l * c)
+    try:
+        noise_dof = np.broadcast_to(np.asarray(noise_dof, dtype=np.float64), (l * c,))
+    except ValueError:
+        raise PaintscanError(f"noise_dof must be a number or {l * c} numbers (inf: no moderation), "
+                             f"got {noise_dof!r}") from None
+    if np.any(np.isnan(noise_dof) | (noise_dof <= 0)):
+        raise PaintscanError(f"noise_dof must be > 0 (inf: no moderation), got {noise_dof.tolist()}")
+    prior = as_prior(prior)
+
+    metric_noise = noise / d  # a pixel seen in every direction: one set of local-wiener cells for all tiles
+
+    def kernel(a, v, n):
+        return reflectance_kernel(a, v[:, :, 0], n[0, 0], light, H, incidence_deg=incidence_deg,
+                                  method=method, prior=prior, noise=noise, noise_dof=noise_dof,
+                                  min_shading=min_shading, metric_noise=metric_noise)
+
+    name = "reflectance-" + tokenize(aligned, valid, normal, light, H, incidence_deg, method,
+                                     prior.samples, noise, noise_dof, min_shading)
+    return da.map_blocks(kernel, aligned, valid, normal, drop_axis=[0, 1], chunks=((WAVELENGTHS.size,), ych, xch),
+                         dtype=REFLECTANCE_DTYPE, name=name, meta=np.empty((0, 0, 0), REFLECTANCE_DTYPE))
+
+
+def rgb_preview(reflectance_array):
+    """8-bit sRGB preview (y, x, 3) uint8 under D65, CIE 1931 2 degree, of a (61, y, x) array (lazy).
+
+    uint8 because it is a preview for viewers (and NGFF/PNG export), not data: the spectra are in
+    ``reflectance``. Uncovered (NaN) pixels are black; colours outside sRGB are clipped.
+    """
+    refl = da.asarray(reflectance_array)
+    if refl.ndim != 3 or refl.shape[0] != WAVELENGTHS.size:
+        raise PaintscanError(f"reflectance must be ({WAVELENGTHS.size}, y, x), got {refl.shape}")
+    if len(refl.chunks[0]) != 1:
+        refl = refl.rechunk({0: -1})
+    return da.map_blocks(srgb_preview_kernel, refl, drop_axis=0, new_axis=2,
+                         chunks=(refl.chunks[1], refl.chunks[2], (3,)), dtype=RGB_DTYPE,
+                         meta=np.empty((0, 0, 0), RGB_DTYPE))
 
 
 # ----------------------------------------------------------------------------- stage
@@ -23,21 +211,13 @@ PARAMETERS = {"method": Choice(*METHODS), "noise": Numbers(optional=True, scalar
 
 
 def run(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, noise=None,
-                      noise_dof=None, min_shading: float = MIN_SHADING) -> None:
+        noise_dof=None, min_shading: float = MIN_SHADING) -> None:
     """Stage ``reflectance``: ``reflectance`` (wavelength, y, x) and its sRGB preview ``rgb`` (y, x, rgb).
 
     The prior is the scan set's ``reflectance_prior`` when it has one, else ``priors.default_prior()``.
     ``noise`` (sigma^2 per band) and ``noise_dof`` (d0; ``inf``: no per-pixel moderation) are
     measured on the painting unless given (``noise_model_dask``).
     """
-    import xarray as xr
-    import zarr
-
-    from paintscan_dask.io import archive as archive_io
-    from paintscan_dask.io.blockstore import store_blocks
-    from paintscan_dask.stages.observations import observations, stored
-    from paintscan_dask.model.priors import Prior
-
     check_method(method)
     obs = observations(archive)
     group = zarr.open_group(str(archive), mode="r", use_consolidated=False)

@@ -1,15 +1,34 @@
-"""Stage ``register``: see ``run``."""
+"""Stage ``register``: the affine map reference pixel (c, r, 1) -> scan pixel (c, r) of every direction.
+
+``ScanSource`` reads windows and block means of the archive's ``raw``; ``register_archive`` runs the
+kernels of ``paintscan_dask.kernels.registration`` on them, one dask task per direction (a
+full-resolution scan is never loaded whole); ``run`` stores the result.
+"""
 
 from __future__ import annotations
 
-import xarray as xr
-from paintscan_dask.io import archive as archive_io
-from paintscan_dask.model.instrument import light_vectors
-from paintscan_dask.parameters import Choice
-from paintscan_dask.parameters import Integer
-from paintscan_dask.parameters import Number
-from paintscan_dask.register import MODELS, SMALLEST_TILE_PX, register_archive
+from pathlib import Path
 
+import dask
+import dask.array as da
+import numpy as np
+import xarray as xr
+import zarr
+
+from paintscan_dask.errors import RegistrationError
+from paintscan_dask.io import archive as archive_io
+from paintscan_dask.kernels.registration import (MODELS, chromaticity, downsampled_to_full, fill_masked, fit_affine,
+                                                 lk_translation, prepare_features, principal_projection,
+                                                 sift_affine, sift_image, texture_strength, tile_grid)
+from paintscan_dask.kernels.resampling import affine_footprint
+from paintscan_dask.model.conventions import FULL_SCALE, affine_rotation_deg, compose_affines
+from paintscan_dask.model.instrument import light_vectors
+from paintscan_dask.parameters import Choice, Integer, Number, check_choice
+
+MIN_TILE_PX = 128
+SMALL_SCAN_TILES = 4
+"""On a scan smaller than ``SMALL_SCAN_TILES * MIN_TILE_PX``, tiles shrink to a quarter of its side."""
+SMALLEST_TILE_PX = 32
 
 PARAMETERS = {
     "sift_size": Integer(minimum=64), "tile_px": Integer(minimum=SMALLEST_TILE_PX, optional=True),
@@ -18,9 +37,176 @@ PARAMETERS = {
 }
 
 
+class ScanSource:
+    """Windows of ``raw`` and the white gains of an archive, read with zarr slicing."""
+
+    def __init__(self, archive):
+        self.archive = str(Path(archive))
+        self.raw = zarr.open_array(self.archive, path="raw", mode="r")
+        white = zarr.open_array(self.archive, path="white_raw", mode="r")
+        self.n_dir, self.n_lamp, _, self.rows, self.cols = self.raw.shape
+        group = zarr.open_group(self.archive, mode="r", use_consolidated=False)
+        self.directions = (np.asarray(group["direction"][...], dtype=float) if "direction" in group
+                           else np.arange(self.n_dir, dtype=float))  # nominal angles, for messages
+        wd = da.from_zarr(white)
+        # typical white counts per (direction,) lamp, channel: the median of a coarse grid
+        step = max(1, min(self.rows, self.cols) // 64)
+        sample = np.asarray(wd[..., ::step, ::step], dtype=np.float64)
+        gains = np.median(sample, axis=(-2, -1))
+        self.white_gain = gains if gains.ndim == 3 else np.broadcast_to(gains, (self.n_dir,) + gains.shape)
+
+    def window(self, direction, r0, r1, c0, c1):
+        """(L, 3, h, w) gain-normalised counts and (h, w) saturation of scan rows r0:r1, cols c0:c1."""
+        r0, c0 = max(r0, 0), max(c0, 0)
+        r1, c1 = min(r1, self.rows), min(c1, self.cols)
+        counts = np.asarray(self.raw[direction, :, :, r0:r1, c0:c1])
+        saturated = np.any(counts >= FULL_SCALE, axis=(0, 1))
+        bands = counts.astype(np.float32) / self.white_gain[direction][:, :, None, None].astype(np.float32)
+        return bands, saturated, (r0, c0)
+
+    def downsampled(self, direction, factor):
+        """(L, 3, rows // f, cols // f) block means (gain-normalised) and their saturation, chunk by chunk."""
+        cube = da.from_zarr(self.raw)[direction]
+        rows, cols = (self.rows // factor) * factor, (self.cols // factor) * factor
+        cube = cube[..., :rows, :cols]
+        if factor > 1:
+            means = da.coarsen(np.mean, cube.astype(np.float32), {2: factor, 3: factor})
+            sat = da.coarsen(np.max, (cube >= FULL_SCALE).any(axis=(0, 1)), {0: factor, 1: factor})
+        else:
+            means, sat = cube.astype(np.float32), (cube >= FULL_SCALE).any(axis=(0, 1))
+        means, sat = dask.compute(means, sat)
+        return means / self.white_gain[direction][:, :, None, None].astype(np.float32), sat
+
+
+def default_tile_px(rows: int, cols: int, max_tiles_per_side: int) -> int:
+    """Side of the fine-alignment tiles: the tiles of one side span half of it, and are at least 128 px;
+    but at most a quarter of the shorter side (at least 32 px), so that a small scan still holds a few.
+
+    Measured at 8192 px: 256 px tiles leave the worst direction 0.11 px off (mean), 128 px tiles 0.43 px.
+    On simulated 256 and 384 px scan sets (a quicklook's binned scans), a quarter of the side registers
+    to 0.19 px mean, 0.39 px max (worst direction).
+    """
+    tile = max(MIN_TILE_PX, max(rows, cols) // (2 * max_tiles_per_side))
+    return max(SMALLEST_TILE_PX, min(tile, min(rows, cols) // SMALL_SCAN_TILES))
+
+
+def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None, max_tiles_per_side=16,
+                     model="affine", ratio=0.75, dark=0.02, passes=2, min_coverage=0.3):
+    """Register every direction of an archive's ``raw`` to the reference direction.
+
+    Coarse: ``sift_affine`` on block-averaged chromaticity images. Fine: ``lk_translation`` of
+    the reference's textured tiles in windows of the scan, then ``fit_affine`` to the tile centres;
+    ``passes`` times, each pass starting from the previous affine.
+
+    Parameters
+    ----------
+    archive : path
+        An archive holding ``raw`` and ``white_raw``.
+    reference_index : int
+        Index of the reference direction (the painting frame).
+    sift_size : int
+        Side (px) of the block-averaged image for SIFT; the factor is a power of two.
+    tile_px : int, optional
+        Side of the full-resolution tiles of the fine alignment; default ``default_tile_px``.
+    max_tiles_per_side : int
+        At most this many candidate tiles along each side of the scan.
+    model : {"rigid", "similarity", "affine"}
+        Degrees of freedom of the fitted map.
+    ratio : float
+        Lowe's ratio test.
+    dark : float
+        Mean reflectance below which a pixel counts as shadow for the features.
+    passes : int
+        Fine-alignment passes.
+    min_coverage : float
+        Share of usable pixels a reference tile needs.
+
+    Returns
+    -------
+    dict
+        ``affine`` (D, 2, 3), ``rotation_deg`` (D,), ``residual_px`` (D,), ``tiles`` (D,) inlier counts,
+        ``coarse`` (D, 2, 3).
+    """
+    check_choice("model", model, MODELS)
+    src = ScanSource(archive)
+    tile_px = tile_px or default_tile_px(src.rows, src.cols, max_tiles_per_side)
+    factor = 1
+    while max(src.rows, src.cols) / (factor * 2) >= sift_size:
+        factor *= 2
+    to_full = downsampled_to_full(factor)
+    to_down = np.linalg.inv(np.vstack([to_full, [0, 0, 1]]))[:2]
+
+    ref_down, ref_sat = src.downsampled(reference_index, factor)
+    ref_feat, ref_w = fill_masked(*chromaticity(ref_down, ref_sat, dark=dark, erode_px=0))
+    projection = principal_projection(ref_feat, ref_w)
+    ref_img = sift_image(ref_feat, ref_w, projection)
+
+    # reference tiles with enough structure
+    tiles = []
+    for r, c in tile_grid(src.rows, src.cols, tile_px, max_tiles_per_side):
+        bands, sat, _ = src.window(reference_index, r - 4, r + tile_px + 4, c - 4, c + tile_px + 4)
+        feat, w = prepare_features(bands, sat, dark=dark)
+        feat, w = feat[:, 4:-4, 4:-4], w[4:-4, 4:-4]
+        if w.mean() < min_coverage:
+            continue
+        tiles.append((r, c, feat, w, texture_strength(feat, w)))
+    if not tiles:
+        raise RegistrationError(f"no textured tile of {tile_px} px in the reference scan ({src.rows} x {src.cols} px); "
+                                "try smaller tiles (--set register.tile_px=64)")
+    strength = np.array([t[-1] for t in tiles])
+    tiles = [t for t, s in zip(tiles, strength) if s >= 0.05 * np.percentile(strength, 90)]
+
+    def one(j):
+        if j == reference_index:
+            return np.hstack([np.eye(2), np.zeros((2, 1))]), np.eye(2, 3), 0.0, len(tiles)
+        down, sat = src.downsampled(j, factor)
+        feat, w = fill_masked(*chromaticity(down, sat, dark=dark, erode_px=0))
+        try:
+            coarse_down, _ = sift_affine(ref_img, sift_image(feat, w, projection), (ref_w > 0).astype(np.uint8),
+                                         (w > 0).astype(np.uint8), ratio=ratio, ransac_px=2.0)
+        except RegistrationError as exc:
+            raise RegistrationError(f"the scans of direction {src.directions[j]:g} do not match the reference "
+                                    f"scan's ({exc}): check that they show the same painting, or loosen the "
+                                    f"ratio test (--set register.ratio=0.8)") from None
+        coarse = compose_affines(to_full, compose_affines(coarse_down, to_down))
+        margin = int(np.ceil(6 + 2 * factor))
+        windows = {}
+        affine = coarse
+        for _ in range(passes):
+            centres, found = [], []
+            for r, c, feat_t, w_t, _ in tiles:
+                lo, hi = affine_footprint(affine, c, r, c + tile_px, r + tile_px, margin)
+                key = (r, c)
+                if np.any(lo < 0) or hi[0] > src.cols or hi[1] > src.rows:
+                    continue  # the tile does not lie wholly on this scan
+                if key not in windows:
+                    bands, wsat, origin = src.window(j, lo[1], hi[1], lo[0], hi[0])
+                    windows[key] = (*prepare_features(bands, wsat, dark=dark), origin)
+                scan_f, scan_w, (wr, wc) = windows[key]
+                local = compose_affines(affine, np.array([[1.0, 0, c], [0, 1.0, r]]))
+                local[:, 2] -= (wc, wr)
+                v, q = lk_translation(feat_t, w_t, scan_f, scan_w, local)
+                centre = np.array([c + (tile_px - 1) / 2, r + (tile_px - 1) / 2])
+                centres.append(centre)
+                found.append(affine[:, :2] @ (centre + v) + affine[:, 2] if q["converged"] else [np.nan] * 2)
+            centres, found = np.array(centres, float).reshape(-1, 2), np.array(found, float).reshape(-1, 2)
+            if np.isfinite(found).all(axis=1).sum() < 6:
+                raise RegistrationError(f"direction {src.directions[j]:g}: fewer than 6 of {len(tiles)} tiles "
+                                        f"aligned; try smaller tiles (--set register.tile_px=64)")
+            affine, inliers, resid = fit_affine(centres, found, model=model)
+        rms = float(np.sqrt(np.mean(resid[inliers] ** 2)))
+        return affine, coarse, rms, int(inliers.sum())
+
+    results = dask.compute(*[dask.delayed(one)(j) for j in range(src.n_dir)])
+    affine = np.stack([r[0] for r in results])
+    return {"affine": affine, "coarse": np.stack([r[1] for r in results]),
+            "rotation_deg": np.array([affine_rotation_deg(a) for a in affine]),
+            "residual_px": np.array([r[2] for r in results]), "tiles": np.array([r[3] for r in results])}
+
+
 def run(scanset, archive, *, progress=None, sift_size: int = 1024, tile_px: int | None = None,
-             max_tiles_per_side: int = 16, model: str = "affine", ratio: float = 0.75, dark: float = 0.02,
-             passes: int = 2) -> None:
+        max_tiles_per_side: int = 16, model: str = "affine", ratio: float = 0.75, dark: float = 0.02,
+        passes: int = 2) -> None:
     """Stage ``register``: write ``affine``, ``rotation_deg``, ``light`` and ``registration_residual_px``.
 
     Parameters are those of ``register_archive``. The light vectors use the registered rotation.

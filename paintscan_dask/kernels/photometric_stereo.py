@@ -1,71 +1,59 @@
-"""Surface normals and albedo by masked Lambertian photometric stereo (Eq. 7-10).
+"""Surface normals and albedo by masked Lambertian photometric stereo (Eq. 7-10), on one tile.
 
-Two NumPy kernels on one tile, then a thin dask layer:
-
-- ``luminance``: each (direction, lamp) observation's RGB -> one luminance,
-  with per-lamp weights from ``luminance_weights`` (Eq. 7-8);
-- ``photometric_stereo``: per pixel, least squares over that pixel's valid
-  observations only (Eq. 9), with one albedo per lamp (default) or one shared
-  albedo (the paper's Eq. 9 as written);
-- ``normals_dask``: maps both over chunks (D, L, 3, ty, tx) -> (3, ty, tx).
+- ``luminance``: each (direction, lamp) observation's RGB -> one luminance, with per-lamp weights
+  from ``luminance_weights`` (Eq. 7-8);
+- ``photometric_stereo``: per pixel, least squares over that pixel's valid observations only
+  (Eq. 9), with one albedo per lamp (default) or one shared albedo (the paper's Eq. 9 as written);
+- ``normals_from_observations``: both on one tile (D, L, 3, ty, tx) -> (4, ty, tx); the stage maps
+  it over the painting (``stages.normals``).
 
 How one lamp's RGB becomes a luminance
 --------------------------------------
-Eq. 8 sums all six bands, but the two lamps are different observations: in
-the *opposite* geometry they light the pixel from opposite sides, and even in
-the *same* geometry one of them may be spoiled (shadow, highlight) when the
-other is not. So every (direction, lamp) pair is its own observation and its
-luminance uses that lamp's three bands only. Any fixed linear combination
-``I = w_k . rho_k`` of lamp k's white-normalised bands is Lambertian with an
-albedo of its own, ``I_jk = a_k n . l_jk / cos(i_k)`` with ``a_k = w_k . (H_k s)``
-(white normalisation divides by the flat white paper's ``cos i``). The
-normal therefore never depends on the weights, as long as each lamp has its
-own albedo ``a_k``. The weights decide only what the albedo means:
-
-- ``"per_lamp"`` (default): V(lambda) fitted by each lamp's own three
-  responses (Eq. 7 per lamp), scaled by ``1 / sum V d_lambda`` (the ``w`` of
-  Eq. 8). Each lamp's albedo then approximates the paint's luminance factor
-  (0..1); the blue lamp's fit is rougher (little long-wave light), so the
-  reported albedo is the first (white) lamp's by default.
-- ``"six_band"``: the six weights of ``instrument.fit_luminance`` split by
-  lamp (lamp k uses c_{3k..3k+2}); the lamps' albedos then add up to the
-  luminance factor (``albedo_lamp="sum"``).
+Eq. 8 sums all six bands, but the two lamps are different observations: in the *opposite*
+geometry they light the pixel from opposite sides, and even in the *same* geometry one of them may
+be spoiled (shadow, highlight) when the other is not. So every (direction, lamp) pair is its own
+observation and its luminance uses that lamp's three bands only. Any fixed linear combination
+``I = w_k . rho_k`` of lamp k's white-normalised bands is Lambertian with an albedo of its own,
+``I_jk = a_k n . l_jk / cos(i_k)`` with ``a_k = w_k . (H_k s)`` (white normalisation divides by the
+flat white paper's ``cos i``). The normal therefore never depends on the weights, as long as each
+lamp has its own albedo ``a_k``. The weights decide only what the albedo means: V(lambda) fitted by
+each lamp's own three responses (Eq. 7 per lamp), scaled by ``1 / sum V d_lambda`` (the ``w`` of
+Eq. 8). Each lamp's albedo then approximates the paint's luminance factor (0..1); the blue lamp's
+fit is rougher (little long-wave light), so the reported albedo is the first (white) lamp's by
+default.
 
 Photometric stereo with one albedo per lamp
 -------------------------------------------
-Per pixel, with lamp k's valid observations ``I_k`` (m_k values), light rows
-``L_k`` (m_k x 3) and 0/1 weights ``W_k`` (the validity mask), accumulate
-``A_k = L_k^T W_k L_k``, ``y_k = L_k^T W_k I_k`` and ``s_k = I_k^T W_k I_k``.
-The model is ``I_k = a_k L_k n`` with a common unit ``n``. Eliminating each
-``a_k`` from the scale-free (relative) misfit, i.e. the distance of ``L_k n``
-from the line spanned by ``I_k``, gives
+Per pixel, with lamp k's valid observations ``I_k`` (m_k values), light rows ``L_k`` (m_k x 3) and
+0/1 weights ``W_k`` (the validity mask), accumulate ``A_k = L_k^T W_k L_k``, ``y_k = L_k^T W_k I_k``
+and ``s_k = I_k^T W_k I_k``. The model is ``I_k = a_k L_k n`` with a common unit ``n``. Eliminating
+each ``a_k`` from the scale-free (relative) misfit, i.e. the distance of ``L_k n`` from the line
+spanned by ``I_k``, gives
 
     min_{|n|=1}  sum_k || (1 - e_k e_k^T) W_k L_k n ||^2,   e_k = W_k I_k / |W_k I_k|
       = n^T M n,   M = sum_k (A_k - y_k y_k^T / s_k),
 
-so ``n`` is the eigenvector of the 3 x 3 matrix ``M`` with the smallest
-eigenvalue (exact on noise-free data; it is the joint fit after normalising
-each lamp's luminance by its own albedo). ``refine`` alternating
-least-squares steps then minimise the absolute misfit
-``sum_k |I_k - a_k L_k n|^2`` (given n: ``a_k = n.y_k / n^T A_k n``; given the
-a_k: ``(sum_k a_k^2 A_k) n = sum_k a_k y_k``), each step lowering it. With
-one lamp, or both lamps sharing every light and mask, this is the plain
-Eq. 9 solution ``n ~ A^-1 y``.
+so ``n`` is the eigenvector of the 3 x 3 matrix ``M`` with the smallest eigenvalue (exact on
+noise-free data; it is the joint fit after normalising each lamp's luminance by its own albedo).
+``refine`` alternating least-squares steps then minimise the absolute misfit
+``sum_k |I_k - a_k L_k n|^2`` (given n: ``a_k = n.y_k / n^T A_k n``; given the a_k:
+``(sum_k a_k^2 A_k) n = sum_k a_k y_k``), each step lowering it. With one lamp, or both lamps
+sharing every light and mask, this is the plain Eq. 9 solution ``n ~ A^-1 y``.
 
-Conditioning: a pixel is NaN unless its valid lights hold 3 non-coplanar
-ones (``lambda_min / lambda_max`` of ``G = sum_k A_k`` at least ``min_rcond``)
-and the per-lamp albedos leave ``n`` determined (the second eigenvalue of
-``M``, over ``lambda_max(G)``, at least ``min_rcond``: two lights of one lamp
-and one of the other, say, are not enough). Normals facing away from the
-sensor (nz <= 0) are NaN too, and so are normals that contradict their own data: a valid
-observation that is not black says its light reaches the facet, so ``l . n > 0`` for it
-(a normal estimated steeper than the truth, from the few lights left on a wall, breaks this).
+Conditioning: a pixel is NaN unless its valid lights hold 3 non-coplanar ones
+(``lambda_min / lambda_max`` of ``G = sum_k A_k`` at least ``min_rcond``) and the per-lamp albedos
+leave ``n`` determined (the second eigenvalue of ``M``, over ``lambda_max(G)``, at least
+``min_rcond``: two lights of one lamp and one of the other, say, are not enough). Normals facing
+away from the sensor (nz <= 0) are NaN too, and so are normals that contradict their own data: a
+valid observation that is not black says its light reaches the facet, so ``l . n > 0`` for it (a
+normal estimated steeper than the truth, from the few lights left on a wall, breaks this).
 
 References
 ----------
-Woodham, R. J. (1980), "Photometric method for determining surface
-orientation from multiple images", Opt. Eng. 19(1), doi:10.1117/12.7972479.
-Tominaga, S. et al., the seed paper, Eq. 7-10.
+Woodham, R. J. (1980), "Photometric method for determining surface orientation from multiple
+images", Opt. Eng. 19(1), doi:10.1117/12.7972479.
+Tominaga et al., "Estimation of surface properties for art paintings using a six-band scanner",
+Eq. 7-10.
 """
 
 from __future__ import annotations
@@ -73,8 +61,8 @@ from __future__ import annotations
 import numpy as np
 
 from paintscan_dask.model.instrument import fit_luminance
+from paintscan_dask.parameters import check_choice
 
-LUMINANCE_METHODS = ("per_lamp", "six_band")
 ALBEDO_MODELS = ("per_lamp", "shared")
 DEFAULT_MIN_RCOND = 1e-3
 """Smallest accepted eigenvalue ratio: three distinct Eq. 10 lights give >= 0.007 (0, 45, 90 deg), any coplanar set 0."""
@@ -82,13 +70,13 @@ DEFAULT_MIN_RCOND = 1e-3
 _BATCH = 1 << 17  # pixels per vectorised batch: bounds the 3x3-per-pixel temporaries (~30 MB)
 
 
-def _check_choice(name, value, choices):
-    if value not in choices:
-        raise ValueError(f"{name}={value!r}: choose one of {', '.join(map(repr, choices))}")
-
-
-def luminance_weights(H, *, n_lamps: int = 2, method: str = "per_lamp") -> np.ndarray:
+def luminance_weights(H, *, n_lamps: int = 2) -> np.ndarray:
     """Weights (lamps, 3) turning one lamp's white-normalised RGB into a luminance (Eq. 7-8).
+
+    V(lambda) is fitted by each lamp's three responses alone. The scale (Eq. 8's ``w``) makes a
+    perfect white diffuser, flat, read luminance 1 under each lamp: the albedo is then a luminance
+    factor, exact for neutral greys. (``sum V d_lambda`` would not do: a lamp with a spiky spectrum
+    fits V's shape but not its integral.)
 
     Parameters
     ----------
@@ -96,27 +84,15 @@ def luminance_weights(H, *, n_lamps: int = 2, method: str = "per_lamp") -> np.nd
         Response matrix of ``instrument.response_matrix``, bands lamp-major.
     n_lamps : int
         Number of lamps.
-    method : {"per_lamp", "six_band"}
-        ``"per_lamp"``: V(lambda) fitted by each lamp's three responses alone;
-        ``"six_band"``: the six-band fit of Eq. 7 split by lamp. The scale
-        (Eq. 8's ``w``) makes a perfect white diffuser, flat, read luminance 1
-        under each lamp (``"per_lamp"``) or summed over the lamps
-        (``"six_band"``): the albedo is then a luminance factor, exact for
-        neutral greys. (``sum V d_lambda`` would not do: a lamp with a spiky
-        spectrum fits V's shape but not its integral.)
 
     Returns
     -------
     ndarray (n_lamps, 3) float64
     """
-    _check_choice("method", method, LUMINANCE_METHODS)
     H = np.asarray(H, dtype=np.float64)
     if H.ndim != 2 or H.shape[0] != 3 * n_lamps:
         raise ValueError(f"H must be ({3 * n_lamps}, 61) for {n_lamps} lamps, got {H.shape}")
     ones = np.ones(H.shape[1])
-    if method == "six_band":
-        c = fit_luminance(H).weights
-        return (c / (c @ (H @ ones))).reshape(n_lamps, 3)
     rows = []
     for k in range(n_lamps):
         Hk = H[3 * k:3 * k + 3]
@@ -281,7 +257,7 @@ def photometric_stereo(luminance, valid, light, *, albedo_model: str = "per_lamp
     >>> np.allclose(n[:, 0], n_true, atol=1e-6), round(float(a[0, 0]), 4)
     (True, 0.3536)
     """
-    _check_choice("albedo_model", albedo_model, ALBEDO_MODELS)
+    check_choice("albedo_model", albedo_model, ALBEDO_MODELS)
     I = np.asarray(luminance, dtype=np.float64)
     valid = np.asarray(valid, dtype=bool)
     light = np.asarray(light, dtype=np.float64)
@@ -307,113 +283,9 @@ def photometric_stereo(luminance, valid, light, *, albedo_model: str = "per_lamp
 def normals_from_observations(aligned, valid, light, *, weights, albedo_lamp=0, **ps_options) -> np.ndarray:
     """Tile kernel: aligned (D, L, 3, ...) -> stacked ``[nx, ny, nz, albedo]`` (4, ...) float32.
 
-    ``albedo_lamp`` picks the reported albedo: a lamp index, or ``"sum"``
-    (for ``"six_band"`` weights). ``ps_options`` go to ``photometric_stereo``.
+    ``albedo_lamp`` is the index of the lamp whose albedo is reported. ``ps_options`` go to
+    ``photometric_stereo``.
     """
     lum = luminance(aligned, weights)
     normal, albedo = photometric_stereo(lum, valid, light, **ps_options)
-    chosen = albedo.sum(axis=0) if albedo_lamp == "sum" else albedo[albedo_lamp]
-    return np.concatenate([normal, chosen[None]], axis=0)
-
-
-def normals_dask(aligned, valid, light, *, weights, albedo_lamp=0, albedo_model: str = "per_lamp",
-                 min_rcond: float = DEFAULT_MIN_RCOND, refine: int = 3):
-    """Dask layer: normals and albedo of a whole painting, chunk by chunk.
-
-    Parameters
-    ----------
-    aligned : dask.array.Array (D, L, 3, y, x)
-        White-normalised values; direction, lamp and channel axes are made
-        one chunk each (the kernel needs whole stacks), y/x chunks are kept.
-    valid : dask.array.Array or ndarray (D, L, y, x) bool
-        Rechunked to ``aligned``'s spatial chunks.
-    light : (D, L, 3) array_like
-        Unit light vectors in the painting frame.
-    weights : (L, 3) array_like
-        ``luminance_weights``.
-    albedo_lamp : int or "sum"
-    albedo_model, min_rcond, refine
-        As in ``photometric_stereo``; checked now, not during the compute.
-
-    Returns
-    -------
-    normal : dask.array.Array (3, y, x) float32
-    albedo : dask.array.Array (y, x) float32
-        Both slices of one blockwise graph: compute or store them together
-        (``dask.compute`` / one ``store``) to run each chunk once.
-    """
-    import dask.array as da
-    from dask.base import tokenize
-
-    _check_choice("albedo_model", albedo_model, ALBEDO_MODELS)
-    aligned = da.asarray(aligned)
-    if aligned.ndim != 5 or aligned.shape[2] != 3:
-        raise ValueError(f"aligned must be (direction, lamp, channel=3, y, x), got {aligned.shape}")
-    D, L = aligned.shape[:2]
-    light = np.asarray(light, dtype=np.float64)
-    weights = np.asarray(weights, dtype=np.float64)
-    if light.shape != (D, L, 3) or weights.shape != (L, 3):
-        raise ValueError(f"light must be {(D, L, 3)} and weights {(L, 3)}, got {light.shape}, {weights.shape}")
-    if albedo_lamp != "sum" and not (isinstance(albedo_lamp, (int, np.integer)) and 0 <= albedo_lamp < L):
-        raise ValueError(f"albedo_lamp={albedo_lamp!r}: a lamp index 0..{L - 1} or 'sum'")
-    valid = da.asarray(valid)
-    if valid.shape != (D, L) + aligned.shape[3:]:
-        raise ValueError(f"valid must be {(D, L) + aligned.shape[3:]}, got {valid.shape}")
-    aligned = aligned.rechunk({0: D, 1: L, 2: 3})
-    valid = valid.rechunk((D, L) + aligned.chunks[3:])
-    stacked = da.blockwise(
-        normals_from_observations, "cyx", aligned, "dlkyx", valid, "dlyx",
-        new_axes={"c": 4}, concatenate=True, dtype=np.float32, light=light, weights=weights,
-        albedo_lamp=albedo_lamp, albedo_model=albedo_model, min_rcond=min_rcond, refine=refine,
-        name="paintscan-normals-" + tokenize(aligned, valid, light, weights, albedo_lamp,
-                                                     albedo_model, min_rcond, refine))
-    return stacked[:3], stacked[3]
-
-
-# ---- the angle kernel and figures (Fig. 9) ---------------------------------------------------
-
-def angle_between_deg(n, t) -> np.ndarray:
-    """Angle (degrees) between vectors along axis 0 of ``n`` and ``t``; NaN where either is NaN.
-
-    atan2 of |n x t| and n.t keeps precision at small angles, where arccos of n.t loses it.
-    """
-    n = np.asarray(n, dtype=np.float64)
-    t = np.asarray(t, dtype=np.float64)
-    cross = np.linalg.norm(np.cross(n, t, axis=0), axis=0)
-    return np.degrees(np.arctan2(cross, np.sum(n * t, axis=0)))
-
-
-def normal_map_rgb(normal, *, method: str = "hsv", max_slant_deg: float = 45.0) -> np.ndarray:
-    """An RGB image (..., 3) in 0..1 of unit normals (3, ...), for figures like the paper's Fig. 9.
-
-    ``"hsv"`` (default, as Fig. 9): the vertical normal is white; hue gives
-    the azimuth of the tilt (0 deg, toward +x: red; 120 deg: green; 240 deg:
-    blue, angles from +x toward +y as in section 3) and saturation the slant,
-    full at ``max_slant_deg``. ``"rgb"``: ``(n + 1) / 2`` (vertical: light
-    blue). NaN normals are black.
-    """
-    from matplotlib.colors import hsv_to_rgb
-
-    n = np.asarray(normal, dtype=np.float64)
-    if method == "rgb":
-        rgb = np.moveaxis((n + 1.0) / 2.0, 0, -1)
-    elif method == "hsv":
-        azimuth = np.mod(np.arctan2(n[1], n[0]), 2 * np.pi) / (2 * np.pi)
-        slant = np.degrees(np.arccos(np.clip(n[2], -1.0, 1.0)))
-        hsv = np.stack([np.nan_to_num(azimuth), np.clip(np.nan_to_num(slant) / max_slant_deg, 0, 1),
-                        np.ones_like(azimuth)], axis=-1)
-        rgb = hsv_to_rgb(hsv)
-    else:
-        raise ValueError(f"method={method!r}: choose 'hsv' or 'rgb'")
-    rgb = np.where(np.isfinite(n).all(axis=0)[..., None], rgb, 0.0)
-    return np.clip(rgb, 0.0, 1.0)
-
-
-def normal_map_legend(size: int = 129, **options) -> np.ndarray:
-    """The colour key of ``normal_map_rgb``: a hemisphere seen from above (size, size, 3)."""
-    u = np.linspace(-1, 1, size)
-    x, y = np.meshgrid(u, u)  # y down the image, as in section 3
-    r2 = x * x + y * y
-    n = np.stack([x, y, np.sqrt(np.clip(1 - r2, 0, 1))])
-    n[:, r2 > 1] = np.nan
-    return normal_map_rgb(n, **options)
+    return np.concatenate([normal, albedo[albedo_lamp][None]], axis=0)

@@ -1,0 +1,287 @@
+"""Registration kernels: features that lighting does not change, SIFT, Lucas-Kanade and affine fits.
+
+Each direction lights the relief from another side, so luminance features move with
+the shading. Registration therefore works on an image that lighting does not change:
+the chromaticity of each lamp's RGB triple (``R/S, B/S`` with ``S = R + G + B``).
+Shading multiplies the three channels of one lamp alike and cancels; shadows (too dark
+to carry a colour) and saturated pixels are masked; highlights, which desaturate the
+colour, are down-weighted as outliers.
+
+1. Coarse: SIFT on a block-averaged chromaticity image, Lowe's ratio test and RANSAC
+   (``cv2.estimateAffinePartial2D``): any rotation, any placement.
+2. Fine: tiles spread over the painting, read at full resolution, each aligned by robust
+   multi-channel Lucas-Kanade (a translation, Tukey weights), then one affine fitted to all
+   tile centres by least squares with outlier rejection.
+
+``paintscan_dask.stages.register`` reads the scans and runs these steps per direction.
+
+References
+----------
+Lowe, D. G., "Distinctive image features from scale-invariant keypoints", IJCV 60 (2004),
+doi:10.1023/B:VISI.0000029664.99615.94.
+Baker, S. and Matthews, I., "Lucas-Kanade 20 years on", IJCV 56 (2004),
+doi:10.1023/B:VISI.0000011205.11775.fd.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from paintscan_dask.errors import RegistrationError
+from paintscan_dask.kernels.resampling import coverage
+from paintscan_dask.parameters import check_choice
+
+MODELS = ("rigid", "similarity", "affine")
+
+
+def chromaticity(bands, saturated=None, *, dark=0.02, erode_px=0):
+    """Illumination-invariant features of a scan window and their weights.
+
+    Parameters
+    ----------
+    bands : (L, 3, h, w) array_like
+        Counts of each lamp's R, G, B divided by the white paper's typical counts
+        (so about reflectance, 0..1).
+    saturated : (h, w) bool array_like, optional
+        Pixels where any band is at full scale.
+    dark : float
+        Mean reflectance below which a pixel carries no colour (shadow); 0..1.
+    erode_px : int
+        Also zero the weight this many pixels around an unusable pixel (gradients).
+
+    Returns
+    -------
+    features : (2 L, h, w) float32
+        ``R/S`` and ``B/S`` of each lamp, 0 where unusable.
+    weight : (h, w) float32
+        1 where every lamp gives a usable colour, else 0.
+    """
+    bands = np.asarray(bands, dtype=np.float32)
+    total = bands.sum(axis=1)  # (L, h, w)
+    ok = np.all(total > 3 * dark, axis=0)
+    if saturated is not None:
+        ok &= ~np.asarray(saturated, dtype=bool)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        features = bands[:, (0, 2)] / total[:, None]
+    features = np.where(ok, features.reshape(-1, *total.shape[1:]), 0.0).astype(np.float32)
+    weight = ok.astype(np.uint8)
+    if erode_px > 0:
+        weight = cv2.erode(weight, np.ones((2 * erode_px + 1,) * 2, np.uint8))
+    return features, weight.astype(np.float32)
+
+
+def fill_masked(features, weight, *, sigma_px=2.0):
+    """Features with unusable pixels filled by normalised Gaussian convolution; (C, h, w), new weight."""
+    den = cv2.GaussianBlur(weight, (0, 0), sigma_px)
+    num = np.stack([cv2.GaussianBlur(plane * weight, (0, 0), sigma_px) for plane in features])
+    filled = np.where(weight > 0, features, num / np.maximum(den, 1e-6))
+    return filled.astype(np.float32), (den > 1e-3).astype(np.float32)
+
+
+def sift_image(features, weight, projection):
+    """One 8-bit image for SIFT: the features projected on ``projection`` (C,), stretched.
+
+    ``projection`` holds ``(vector (C,), low, high)``: the value range mapped to 0..255.
+    """
+    vector, low, high = projection
+    value = np.tensordot(vector, features, 1)
+    image = np.clip((value - low) / (high - low) * 255.0, 0, 255)
+    return np.where(weight > 0, image, 127).astype(np.uint8)
+
+
+def principal_projection(features, weight):
+    """The first principal component of the features over weighted pixels, with its 1-99 % range."""
+    samples = features[:, weight > 0].T.astype(np.float64)
+    mean = samples.mean(axis=0)
+    _, _, vt = np.linalg.svd(samples - mean, full_matrices=False)
+    value = samples @ vt[0]
+    low, high = np.percentile(value, [1, 99])
+    return vt[0], low, high
+
+
+def sift_affine(ref_image, scan_image, ref_mask=None, scan_mask=None, *, ratio=0.75, ransac_px=2.0):
+    """Coarse affine ref -> scan of two 8-bit images by SIFT, Lowe's ratio test and RANSAC.
+
+    Returns
+    -------
+    affine : (2, 3) float64
+        Rotation, uniform scale and translation (``cv2.estimateAffinePartial2D``), px of the images.
+    inliers : int
+    """
+    sift = cv2.SIFT_create()
+    k1, d1 = sift.detectAndCompute(ref_image, ref_mask)
+    k2, d2 = sift.detectAndCompute(scan_image, scan_mask)
+    if d1 is None or d2 is None or len(k1) < 3 or len(k2) < 3:
+        raise RegistrationError("too few SIFT features; is the painting in the scan?")
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
+    good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < ratio * p[1].distance]
+    if len(good) < 6:
+        raise RegistrationError(f"only {len(good)} SIFT matches pass the ratio test {ratio}")
+    src = np.float32([k1[m.queryIdx].pt for m in good])
+    dst = np.float32([k2[m.trainIdx].pt for m in good])
+    affine, inliers = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=ransac_px,
+                                                  maxIters=10000, confidence=0.999, refineIters=20)
+    if affine is None or inliers.sum() < 6:
+        raise RegistrationError("RANSAC found no consistent affine among the SIFT matches")
+    return affine.astype(np.float64), int(inliers.sum())
+
+
+def warp_window(window, matrix, shape, *, flags=cv2.INTER_CUBIC):
+    """Resample ``window`` (..., h, w) at ``matrix`` (2, 3: output pixel -> window pixel), shape (rows, cols)."""
+    lead = window.shape[:-2]
+    flat = np.asarray(window, dtype=np.float32).reshape(-1, *window.shape[-2:])
+    out = [cv2.warpAffine(plane, matrix, (shape[1], shape[0]), flags=flags | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE) for plane in flat]
+    return np.stack(out).reshape(*lead, *shape)
+
+
+def structure_tensor(weight, gx, gy):
+    """The 2 x 2 weighted sum of gradient products ``[[gx gx, gx gy], [gx gy, gy gy]]`` over all channels."""
+    return np.array([[np.sum(weight * gx * gx), np.sum(weight * gx * gy)],
+                     [np.sum(weight * gx * gy), np.sum(weight * gy * gy)]])
+
+
+def texture_strength(features, weight):
+    """The smaller eigenvalue of the ``structure_tensor`` of a tile's features (C, h, w): how well it aligns."""
+    gy, gx = np.gradient(features, axis=(1, 2))
+    return float(np.linalg.eigvalsh(structure_tensor(weight, gx, gy))[0])
+
+
+def lk_translation(ref, ref_weight, scan, scan_weight, matrix, *, iterations=30, tol_px=5e-3, robust_after=3):
+    """Robust multi-channel Lucas-Kanade: the shift ``v`` (px, reference frame) of one tile.
+
+    The tile's reference pixel p is found in the scan window at ``matrix @ (p + v, 1)``.
+    After ``robust_after`` least-squares steps, Tukey weights (4.685 robust sigmas per
+    channel) drop outliers such as highlights.
+
+    Parameters
+    ----------
+    ref, ref_weight : (C, h, w), (h, w) float32
+        ``prepare_features`` of the reference tile.
+    scan, scan_weight : (C, H, W), (H, W) float32
+        ``prepare_features`` of the scan window.
+    matrix : (2, 3)
+        Current map tile pixel (x, y) -> window pixel.
+
+    Returns
+    -------
+    shift : (2,) float64, px (x, y); NaN if the tile could not be aligned
+    quality : dict
+        ``min_eig`` (structure of the tile), ``rms`` (robust residual), ``converged``.
+    """
+    failed = np.full(2, np.nan), {"min_eig": 0.0, "rms": np.nan, "converged": False}
+    shape = ref.shape[1:]
+    lin = matrix[:, :2]
+    v = np.zeros(2)
+    gy_ref, gx_ref = np.gradient(ref, axis=(1, 2))
+    converged, h_mat, rms, sigma = False, np.zeros((2, 2)), np.nan, None
+    ref_weight = ref_weight * coverage(matrix, slice(0, shape[0]), slice(0, shape[1]), scan.shape[-2:], margin=3.0)
+    for it in range(iterations):
+        m = matrix.copy()
+        m[:, 2] += lin @ v
+        features = warp_window(scan, m, shape)
+        weight = ref_weight * (warp_window(scan_weight, m, shape, flags=cv2.INTER_LINEAR) > 0.999)
+        error = ref - features
+        gy, gx = np.gradient(features, axis=(1, 2))
+        gx, gy = 0.5 * (gx + gx_ref), 0.5 * (gy + gy_ref)
+        used = weight > 0
+        if used.mean() < 0.1:
+            return failed
+        w = np.broadcast_to(weight, error.shape)
+        if it >= robust_after:
+            if sigma is None:  # the scale is fixed once, after the least-squares steps
+                sigma = 1.4826 * np.median(np.abs(error[:, used]), axis=1) + 1e-6
+            u = error / (4.685 * sigma[:, None, None])
+            w = weight * np.where(np.abs(u) < 1, (1 - u**2) ** 2, 0.0)
+        h_mat = structure_tensor(w, gx, gy)
+        b = np.array([np.sum(w * gx * error), np.sum(w * gy * error)])
+        try:
+            step = np.linalg.solve(h_mat, b)
+        except np.linalg.LinAlgError:
+            return failed
+        v += np.clip(step, -1.0, 1.0)
+        rms = float(np.sqrt(np.sum(w * error**2) / max(np.sum(w), 1e-9)))
+        if it >= robust_after and np.max(np.abs(step)) < tol_px:
+            converged = True
+            break
+    return v, {"min_eig": float(np.linalg.eigvalsh(h_mat)[0]), "rms": rms, "converged": converged}
+
+
+def prepare_features(bands, saturated, *, dark=0.02, smooth_px=1.0):
+    """``chromaticity`` with unusable pixels filled, smoothed by a Gaussian of ``smooth_px``; and its weight."""
+    features, weight = chromaticity(bands, saturated, dark=dark)
+    return _smooth(fill_masked(features, weight)[0], smooth_px), weight
+
+
+def _smooth(features, sigma_px):
+    if sigma_px <= 0:
+        return features
+    return np.stack([cv2.GaussianBlur(p, (0, 0), sigma_px) for p in features])
+
+
+def fit_affine(src, dst, *, model="affine", reject_sigma=3.0, floor_px=0.05, weights=None):
+    """Least-squares 2 x 3 affine ``dst ~ A (src, 1)`` with iterative outlier rejection.
+
+    Parameters
+    ----------
+    src, dst : (n, 2) array_like, px (c, r)
+    model : {"rigid", "similarity", "affine"}
+    reject_sigma : float
+        Drop points whose residual exceeds this many robust sigmas (MAD), at least ``floor_px``.
+
+    Returns
+    -------
+    affine : (2, 3) float64
+    inliers : (n,) bool
+    residual_px : (n,) float64
+    """
+    check_choice("model", model, MODELS)
+    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    weights = np.ones(len(src)) if weights is None else np.asarray(weights, float)
+    inliers = np.isfinite(dst).all(axis=1) & np.isfinite(src).all(axis=1)
+    for _ in range(20):
+        affine = _solve_affine(src[inliers], dst[inliers], weights[inliers], model)
+        pred = src @ affine[:, :2].T + affine[:, 2]
+        resid = np.linalg.norm(np.where(np.isfinite(dst), dst, 1e9) - pred, axis=1)
+        sigma = 1.4826 * np.median(resid[inliers])
+        keep = np.isfinite(dst).all(axis=1) & (resid <= max(reject_sigma * sigma, floor_px))
+        if np.array_equal(keep, inliers) or keep.sum() < 4:
+            break
+        inliers = keep
+    return affine, inliers, resid
+
+
+def _solve_affine(src, dst, w, model):
+    sw = np.sqrt(w)[:, None]
+    if model == "affine":
+        design = np.column_stack([src, np.ones(len(src))])
+        coef, *_ = np.linalg.lstsq(design * sw, dst * sw, rcond=None)
+        return coef.T
+    # similarity: x' = a x - b y + tx, y' = b x + a y + ty
+    n = len(src)
+    design = np.zeros((2 * n, 4))
+    design[0::2] = np.column_stack([src[:, 0], -src[:, 1], np.ones(n), np.zeros(n)])
+    design[1::2] = np.column_stack([src[:, 1], src[:, 0], np.zeros(n), np.ones(n)])
+    w2 = np.repeat(sw[:, 0], 2)[:, None]
+    (a, b, tx, ty), *_ = np.linalg.lstsq(design * w2, dst.reshape(-1, 1)[:, 0] * w2[:, 0], rcond=None)
+    if model == "rigid":
+        scale = np.hypot(a, b)
+        a, b = a / scale, b / scale
+        centre_s, centre_d = np.average(src, axis=0, weights=w), np.average(dst, axis=0, weights=w)
+        tx, ty = centre_d - np.array([[a, -b], [b, a]]) @ centre_s
+    return np.array([[a, -b, tx], [b, a, ty]])
+
+
+def downsampled_to_full(factor):
+    """Affine: pixel of a ``factor``-times block-averaged image -> full-resolution pixel (block centres)."""
+    off = (factor - 1) / 2.0
+    return np.array([[factor, 0, off], [0, factor, off]], dtype=np.float64)
+
+
+def tile_grid(rows, cols, tile_px, max_per_side, border=4):
+    """Top-left corners (r, c) of square tiles of ``tile_px`` on a scan, ``border`` px from its edges,
+    at most about ``max_per_side`` along the shorter side, overlapping by at most a quarter."""
+    step = max(3 * tile_px // 4, int(np.ceil((min(rows, cols) - tile_px - 2 * border) / max_per_side)))
+    return [(r, c) for r in range(border, rows - tile_px - border + 1, step)
+            for c in range(border, cols - tile_px - border + 1, step)]

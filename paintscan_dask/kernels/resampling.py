@@ -1,0 +1,152 @@
+"""Warp kernels: white normalisation in the scanner frame and resampling into the painting frame.
+
+White normalisation happens in the scanner frame (``docs/conventions.md``, instrument model), where
+the white paper lies: ``rho = raw / white * (H s_white)`` per band. A painting-frame block maps its
+corners through the direction's affine (reference pixel -> scan pixel) and reads only that window of
+the scan (a rotated footprint for a 45-degree scan, never whole rows), which it resamples.
+
+A block's output holds NaN where the direction does not cover a pixel, and flags as saturated the
+pixels whose bilinear footprint touches a scan pixel with a channel at full scale.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from paintscan_dask.model.conventions import FULL_SCALE
+
+KERNELS = {"linear": 1, "cubic": 3, "quintic": 5}
+"""Interpolation kernels by name: the order of the ``scipy.ndimage.map_coordinates`` spline.
+
+Not ``cv2.warpAffine``: it rounds source positions to 1/32 px in fixed point, so its
+result depends on where a chunk starts (chunked != unchunked) and adds up to 1/64 px of
+position error."""
+SUPPORT_PX = {"linear": 1, "cubic": 12, "quintic": 16}
+"""Margin (px) read around a window: the kernel's reach, or for the splines the decay of
+their prefilter (pole 0.27 for cubic: 0.27^12 < 1e-6), so that chunks agree to float32."""
+DEFAULT_KERNEL = "linear"
+"""The default: photometric stereo needs each resampled observation to be a convex mixture of the
+scan pixels around it. The cubic spline is the more accurate interpolator of smooth images, but its
+negative lobes ring at stroke walls, where the shading changes within a pixel, into mixtures no
+normal explains: on the 2048 px development paintings (seeds 8513, 8601) the mean normal error is
+1.26 / 1.52 degrees with linear against 1.57 / 2.22 with the cubic spline, and the mean height error
+9.2 / 12.1 against 11.6 / 18.3 um (``docs/method.md``)."""
+SATURATED_WEIGHT = 1e-3
+"""An output pixel is saturated when saturated scan pixels carry more than this share of its bilinear weight
+(that is: any; a clipped neighbour biases the interpolated value)."""
+
+
+def white_normalise(raw, white, signal):
+    """White normalisation: ``rho = raw / white * (H s_white)``, float32 (``docs/conventions.md``).
+
+    Parameters
+    ----------
+    raw, white : (L, 3, h, w) array_like
+        Scanner counts of the painting and of the white paper (same scanner-frame pixels).
+    signal : (L, 3) array_like
+        ``H s_white`` per band (``instrument.white_signal``), in the units of ``H s``.
+    """
+    white = np.asarray(white, dtype=np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho = np.asarray(raw, dtype=np.float32) / white * np.asarray(signal, np.float32)[..., None, None]
+    return np.where(white > 0, rho, np.nan).astype(np.float32)
+
+
+def affine_footprint(affine, x0, y0, x1, y1, margin):
+    """Integer box around the rectangle with corners (x0, y0) and (x1, y1) mapped by ``affine`` (2, 3).
+
+    Returns ``(low, high)``: (2,) int, (x, y), the floor of the mapped corners' minimum less ``margin``
+    and the ceiling of their maximum plus ``margin``; not clipped.
+    """
+    corners = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]], float)
+    mapped = corners @ np.asarray(affine)[:, :2].T + np.asarray(affine)[:, 2]
+    return np.floor(mapped.min(axis=0)).astype(int) - margin, np.ceil(mapped.max(axis=0)).astype(int) + margin
+
+
+def source_window(affine, rows, cols, scan_shape, margin):
+    """Scan rows/cols ``(r0, r1, c0, c1)`` that output rows ``rows`` and cols ``cols`` (slices) map into.
+
+    The ``affine_footprint`` of the output block's corner pixels, grown by ``margin`` px and clipped
+    to the scan. ``None`` when empty.
+    """
+    (c0, r0), high = affine_footprint(affine, cols.start, rows.start, cols.stop - 1, rows.stop - 1, margin)
+    c1, r1 = high + 1
+    r0, c0 = max(r0, 0), max(c0, 0)
+    r1, c1 = min(r1, scan_shape[0]), min(c1, scan_shape[1])
+    return None if r0 >= r1 or c0 >= c1 else (r0, r1, c0, c1)
+
+
+def coverage(affine, rows, cols, scan_shape, margin=0):
+    """(h, w) bool: output pixels whose scan position lies on the scan, ``margin`` px or more inside
+    its outer pixel centres."""
+    r, c = np.mgrid[rows, cols]
+    x = affine[0, 0] * c + affine[0, 1] * r + affine[0, 2]
+    y = affine[1, 0] * c + affine[1, 1] * r + affine[1, 2]
+    return ((x >= margin) & (x <= scan_shape[1] - 1 - margin)
+            & (y >= margin) & (y <= scan_shape[0] - 1 - margin))
+
+
+def resample(values, matrix, shape, *, kernel=DEFAULT_KERNEL):
+    """Resample planes ``values`` (..., h, w) at ``matrix`` (output pixel (x, y) -> input pixel), float32.
+
+    Source positions are computed in float64; outside the input, the nearest edge value.
+    """
+    lead = values.shape[:-2]
+    flat = np.asarray(values, dtype=np.float64).reshape(-1, *values.shape[-2:])
+    r, c = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float64)
+    coords = np.stack([matrix[1, 0] * c + matrix[1, 1] * r + matrix[1, 2],
+                       matrix[0, 0] * c + matrix[0, 1] * r + matrix[0, 2]])
+    out = [ndimage.map_coordinates(np.nan_to_num(plane), coords, order=KERNELS[kernel], mode="nearest")
+           for plane in flat]
+    return np.stack(out).astype(np.float32).reshape(*lead, *shape)
+
+
+def warp_block(raw, white, signal, affine, rows, cols, scan_shape, *, kernel=DEFAULT_KERNEL):
+    """White-normalised values and saturation of one direction on one painting-frame block.
+
+    Parameters
+    ----------
+    raw, white : callables ``(r0, r1, c0, c1) -> (L, 3, h, w)`` counts of the scan / white paper
+    signal : (L, 3)
+        ``H s_white``.
+    affine : (2, 3)
+        Reference pixel (c, r, 1) -> scan pixel (c, r) of this direction.
+    rows, cols : slice
+        The block in the painting frame (reference pixels).
+
+    Returns
+    -------
+    rho : (L, 3, h, w) float32, NaN where uncovered
+    saturated : (L, h, w) bool
+    """
+    shape = (rows.stop - rows.start, cols.stop - cols.start)
+    n_lamp = len(signal)
+    rho = np.full((n_lamp, 3) + shape, np.nan, np.float32)
+    saturated = np.zeros((n_lamp,) + shape, bool)
+    window = source_window(affine, rows, cols, scan_shape, SUPPORT_PX[kernel] + 1)
+    if window is None:
+        return rho, saturated
+    r0, r1, c0, c1 = window
+    counts = raw(r0, r1, c0, c1)
+    matrix = np.array(affine, dtype=np.float64)
+    matrix[:, 2] += matrix[:, :2] @ [cols.start, rows.start] - [c0, r0]
+    values = resample(white_normalise(counts, white(r0, r1, c0, c1), signal), matrix, shape, kernel=kernel)
+    full = (counts >= FULL_SCALE).any(axis=1).astype(np.float32)
+    touched = resample(full, matrix, shape, kernel="linear") > SATURATED_WEIGHT
+    inside = coverage(affine, rows, cols, scan_shape)
+    rho[:] = np.where(inside, values, np.nan)
+    saturated[:] = touched & inside
+    return rho, saturated
+
+
+def to_painting_frame(mask, affine, shape):
+    """Nearest-neighbour warp of a scanner-frame image (rows, cols) into the painting frame ``shape``.
+
+    For truth masks and other labels; pixels that map off the scan read 0.
+    """
+    matrix = np.asarray(affine, dtype=np.float64)
+    return cv2.warpAffine(np.asarray(mask).astype(np.uint8), matrix, (shape[1], shape[0]),
+                          flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=0) > 0

@@ -1,0 +1,322 @@
+"""Data selection: which observations (direction, lamp) of each pixel photometric stereo may use.
+
+Every method drops uncovered (NaN) and saturated observations; then it drops shadows and highlights by
+one of the tests of ``METHODS``:
+
+``"ratio"``
+    The paper's Eq. 4, ``|rgb_1| / |rgb_2| >= T``, between the two lamps of one direction. The ratio is
+    divided by its per-pixel median over directions (the paint's own ratio of the two lamps), and the
+    lamp that departs more from its own median over directions is the one dropped. It cannot see a
+    shadow or highlight that both lamps share, so it finds nothing when both lamps light from the same
+    side (``docs/method.md``, "select").
+``"lambertian"``
+    Per pixel and lamp, a robust Lambertian fit ``I_j = m . l_j`` over the directions (``I`` = sum of
+    the lamp's three channels, ``l_j`` the registered light vectors): observations darker than ``dark``
+    times the pixel's upper quartile are shadows; then the largest set of observations that one ``m``
+    explains within ``threshold`` times the local scatter is kept (``fit="consensus"``, below); finally
+    the neighbours of highlights that are brighter than the fit go too. Works for any lamp geometry.
+
+    The consensus tries the ``m`` through every three observations of a pixel and lamp (56 for eight
+    directions) and keeps the one most observations agree with, as RANSAC does with all its minimal
+    samples. Dropping the worst residual of the full fit one at a time (``fit="backward"``) fails where
+    two highlights pull the first fit: the clean observations then look worst and go, and the
+    highlights stay (on a 2048 px painting, seed 8513, the consensus gives a mean normal error of 1.56
+    degrees against 1.80; ``docs/method.md``). It runs only where the least-squares fit leaves an
+    outlier: 1.6x the time of the backward test per block (``docs/performance.md``).
+
+    The scatter is local because the model error is: on smooth paint the residuals are the sensor noise
+    (~0.7 %), but where the relief changes within a pixel each direction, rotated on the bed, resamples
+    it differently and clean residuals reach 5 % and more. On simulated 1024 px paintings, at highlight
+    and shadow recall >= 0.9, the local scatter drops 21-23 % of the clean observations, one global
+    sigma 25-32 % (``docs/method.md``).
+
+References
+----------
+Tominaga et al., "Estimation of surface properties for art paintings using a six-band scanner", Eq. 4
+and Eq. 9.
+"""
+
+from __future__ import annotations
+
+import inspect
+
+import numpy as np
+from scipy import ndimage
+
+from paintscan_dask.errors import PaintscanError
+from paintscan_dask.kernels.lambertian_fit import backward_fit, consensus_fit, relative_residual
+from paintscan_dask.parameters import check_choice
+
+
+def usable(aligned, saturated=None):
+    """(D, L, ...) bool: covered (no NaN channel) and not saturated."""
+    ok = np.all(np.isfinite(aligned), axis=2)
+    return ok if saturated is None else ok & ~np.asarray(saturated, bool)
+
+
+def quantile_over_directions(values, valid, q):
+    """The ``q`` quantile (nearest rank) of ``values`` (D, ...) over axis 0 where ``valid``; NaN if none.
+
+    Much faster than ``np.nanpercentile`` along a short axis.
+    """
+    ordered = np.sort(np.where(valid, values, np.inf), axis=0)
+    count = valid.sum(axis=0)
+    rank = np.clip(np.rint(q * (count - 1)).astype(int), 0, None)
+    out = np.take_along_axis(ordered, rank[None], axis=0)[0]
+    return np.where(count > 0, out, np.nan)
+
+
+def median_over_directions(values, valid):
+    """The median of ``values`` (D, ...) over axis 0 where ``valid`` (the mean of the middle two for an
+    even count, as ``np.nanmedian``); NaN if none. A sort along the short axis: 5x faster than
+    ``np.nanmedian``, which masks."""
+    ordered = np.sort(np.where(valid, values, np.inf), axis=0)
+    count = valid.sum(axis=0)
+    low = np.take_along_axis(ordered, np.maximum((count - 1) // 2, 0)[None], axis=0)[0]
+    high = np.take_along_axis(ordered, (count // 2)[None], axis=0)[0]
+    with np.errstate(invalid="ignore"):
+        return np.where(count > 0, (low + high) / 2, np.nan)
+
+
+def ratio_select(aligned, light, saturated=None, *, threshold=1.3):
+    """Eq. 4 between two lamps; see the module docstring.
+
+    Parameters
+    ----------
+    aligned : (D, 2, 3, ...) float
+        White-normalised values (``aligned``).
+    light : (D, 2, 3)
+        Unused (the test needs no geometry); kept for one signature.
+    threshold : float
+        T of Eq. 4 (> 1), on the ratio divided by its median over directions.
+
+    Returns
+    -------
+    (D, 2, ...) bool
+    """
+    if aligned.shape[1] != 2:
+        raise PaintscanError(f"method 'ratio' compares two lamps; the archive has {aligned.shape[1]}")
+    if not threshold > 1:
+        raise PaintscanError(f"threshold {threshold}: T of Eq. 4 must exceed 1")
+    valid = usable(aligned, saturated)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        norm = np.sqrt(np.sum(np.asarray(aligned, np.float64) ** 2, axis=2))  # (D, 2, ...)
+        both = valid.all(axis=1)
+        norm = np.where(both[:, None], norm, np.nan)
+        log_norm = np.log(np.maximum(np.nan_to_num(norm), 1e-12))
+        level = log_norm - quantile_over_directions(log_norm, both[:, None], 0.5)
+        q = level[:, 0] - level[:, 1]  # log of the normalised ratio
+        q = q - quantile_over_directions(q, both, 0.5)
+    flagged = np.abs(q) >= np.log(threshold)
+    # q > 0: lamp 1 too bright (highlight) or lamp 2 too dark (shadow); the larger departure loses
+    drop_first = flagged & (np.abs(level[:, 0]) >= np.abs(level[:, 1]))
+    valid[:, 0] &= ~drop_first
+    valid[:, 1] &= ~(flagged & ~drop_first)
+    return valid
+
+
+def lambertian_select(aligned, light, saturated=None, *, threshold=8.0, noise=0.05, dark=0.25, halo=1.0,
+                      halo_px=2, min_kept=4, max_drop=5, scatter_px=5, fit="consensus"):
+    """Robust per-pixel Lambertian test; see the module docstring.
+
+    Parameters
+    ----------
+    aligned : (D, L, 3, ...) float
+    light : (D, L, 3)
+        Unit light vectors in the painting frame (registered rotation).
+    threshold : float
+        Drop an observation whose relative residual ``(I - m.l) / max(m.l, 0.3 mean I)`` exceeds
+        ``threshold`` times the local scatter (below). A strict test: the weaker rims of highlights
+        go by the ``halo`` growth from their cores.
+    noise : float
+        Relative sigma of a clean observation about the Lambertian fit on smooth paint
+        (``estimate_noise``): the floor of the local scatter.
+    dark : float
+        Observations below ``dark`` times the pixel's upper-quartile intensity (over directions)
+        are shadows.
+    halo : float
+        Highlight halo, in units of the local scatter: an observation next to (3 x 3, same direction
+        and lamp) a saturated, too-bright or halo observation is dropped when its own residual
+        exceeds ``halo`` scatters. Needs 2-D blocks (..., y, x); ``None`` turns it off.
+    halo_px : int
+        Rounds of that growth: how far (px) the halo reaches from a highlight's core. The default
+        covers the reach of the warp kernels (1 px linear, 2 px cubic), over which they spread a
+        highlight.
+    min_kept : int
+        Never keep fewer (3 unknowns of Eq. 9, plus one to check them).
+    max_drop : int
+        At most this many residual drops per pixel and lamp (``fit="backward"``).
+    scatter_px : int or None
+        Window of the local scatter (module docstring): the median, over the window and over all
+        directions and lamps, of 1.4826 |residual| after setting each pixel's two worst
+        observations aside (``SCATTER_TRIM``), never below ``noise``. Needs 2-D blocks; ``None``
+        uses ``noise`` everywhere.
+    fit : {"consensus", "backward"}
+        How the outliers are found (module docstring). ``estimate_noise`` uses ``"backward"``: it
+        sets exactly one observation aside, then iterates a 3-sigma test.
+
+    Returns
+    -------
+    (D, L, ...) bool
+    """
+    aligned = np.asarray(aligned)
+    valid = usable(aligned, saturated)
+    d, n_lamp = valid.shape[:2]
+    spatial = valid.shape[2:]
+    intensity = np.nansum(np.asarray(aligned, np.float64), axis=2).reshape(d, n_lamp, -1)
+    light = np.asarray(light, np.float64)
+    valid = valid.reshape(d, n_lamp, -1)
+    for k in range(n_lamp):
+        level = quantile_over_directions(intensity[:, k], valid[:, k], 0.75)
+        valid[:, k] &= ~(intensity[:, k] < dark * level)
+    scale = np.full(valid.shape[-1], float(noise))
+    if scatter_px is not None and len(spatial) == 2:
+        scale = local_scatter(intensity, light, valid, spatial, floor=noise, size=scatter_px).reshape(-1)
+    bright = np.zeros(valid.shape, bool)
+    rel = np.zeros(valid.shape)
+    check_choice("fit", fit, FITS)
+    for k in range(n_lamp):
+        if fit == "consensus":
+            rel[:, k], bright[:, k] = consensus_fit(intensity[:, k], light[:, k], valid[:, k], threshold * scale,
+                                                    min_kept=min_kept)
+        else:
+            rel[:, k], bright[:, k] = backward_fit(intensity[:, k], light[:, k], valid[:, k], threshold * scale,
+                                                   min_kept=min_kept, max_drop=max_drop)
+    valid = valid.reshape(d, n_lamp, *spatial)
+    if halo is not None and len(spatial) == 2:
+        seeds = bright.reshape(valid.shape)
+        if saturated is not None:
+            seeds |= np.asarray(saturated, bool)
+        excess = rel.reshape(valid.shape) > halo * scale.reshape(spatial)
+        for _ in range(halo_px):
+            grown = _dilate(seeds) & excess & valid
+            valid &= ~grown
+            seeds = seeds | grown
+    return valid
+
+
+FITS = ("consensus", "backward")
+"""How ``lambertian_select`` finds the outliers (``kernels.lambertian_fit``)."""
+
+SCATTER_TRIM = 2
+"""Observations per pixel and lamp set aside before the local scatter is measured: a cast shadow
+the ``dark`` test missed and a highlight can spoil the same pixel."""
+
+
+def local_scatter(intensity, light, valid, spatial, *, floor, size):
+    """(y, x) robust local scatter of the relative residuals (``lambertian_select``'s ``scatter_px``)."""
+    d, n_lamp = valid.shape[:2]
+    residual = np.zeros(valid.shape)
+    kept = np.zeros(valid.shape, bool)
+    columns = np.arange(valid.shape[-1])
+    for k in range(n_lamp):
+        trimmed = valid[:, k].copy()
+        for _ in range(SCATTER_TRIM):
+            rel = relative_residual(intensity[:, k], light[:, k], trimmed)
+            worst = np.argmax(np.where(trimmed, np.abs(rel), -np.inf), axis=0)
+            trimmed[worst, columns] &= trimmed.sum(axis=0) <= 4
+        residual[:, k] = np.abs(relative_residual(intensity[:, k], light[:, k], trimmed))
+        kept[:, k] = trimmed
+    per_pixel = 1.4826 * median_over_directions(residual.reshape(d * n_lamp, -1), kept.reshape(d * n_lamp, -1))
+    per_pixel = np.where(np.isfinite(per_pixel), per_pixel, floor).reshape(spatial)  # nothing usable: the floor
+    return np.maximum(ndimage.median_filter(per_pixel, size=size, mode="nearest"), floor)
+
+
+def _dilate(mask):
+    """3 x 3 binary dilation over the last two axes."""
+    padded = np.pad(mask, [(0, 0)] * (mask.ndim - 2) + [(1, 1), (1, 1)])
+    out = np.zeros_like(mask)
+    rows, cols = mask.shape[-2:]
+    for dr in range(3):
+        for dc in range(3):
+            out |= padded[..., dr:dr + rows, dc:dc + cols]
+    return out
+
+
+def estimate_noise(aligned, light, saturated=None, *, dark=0.25, iterations=10):
+    """Relative sigma of clean observations about the Lambertian fit, from a sample block.
+
+    Shadows go by the ``dark`` test. A first fit always sets the worst observation of each
+    pixel aside (a trimmed start, so that one highlight per pixel cannot inflate the scale);
+    then a 3-sigma rejection is iterated to convergence. The sigma is the MAD of the kept
+    relative residuals at pixels whose fit keeps at least 5 observations (over-determined by 2).
+    """
+    valid = lambertian_select(aligned, light, saturated, threshold=0.0, noise=1.0, dark=dark, halo=None,
+                              max_drop=1, scatter_px=None, fit="backward")
+    sigma = _residual_mad(aligned, light, valid)
+    for _ in range(iterations):
+        valid = lambertian_select(aligned, light, saturated, threshold=3.0, noise=sigma, dark=dark, halo=None,
+                                  scatter_px=None, fit="backward")
+        new = _residual_mad(aligned, light, valid)
+        if abs(new - sigma) < 0.02 * sigma:
+            return new
+        sigma = new
+    return sigma
+
+
+def _residual_mad(aligned, light, valid):
+    """1.4826 median |relative residual| of the kept observations at pixels keeping >= 5 (0.05 if none)."""
+    d, n_lamp = valid.shape[:2]
+    intensity = np.nansum(np.asarray(aligned, np.float64), axis=2).reshape(d, n_lamp, -1)
+    valid = valid.reshape(d, n_lamp, -1)
+    rel = []
+    for k in range(n_lamp):
+        over = valid[:, k].sum(axis=0) >= 5
+        r = relative_residual(intensity[:, k], np.asarray(light, float)[:, k], valid[:, k])
+        rel.append(r[:, over][valid[:, k][:, over]])
+    rel = np.concatenate(rel)
+    return float(1.4826 * np.median(np.abs(rel))) if rel.size else 0.05
+
+
+METHODS = {"ratio": ratio_select, "lambertian": lambertian_select}
+"""Selection methods by name."""
+DEFAULT_METHOD = "lambertian"
+
+
+def halo_px(method, params) -> int:
+    """Neighbours a chunk must read from each side: the highlight halo's reach plus half the scatter window.
+
+    The halo grows from cores found with their own scatter window, so this is a safe bound.
+    """
+    if method != "lambertian":
+        return 0
+    defaults = inspect.signature(lambertian_select).parameters
+    value = {name: params.get(name, defaults[name].default) for name in ("scatter_px", "halo", "halo_px")}
+    halo = 0 if value["halo"] is None else int(value["halo_px"])
+    return halo + (0 if value["scatter_px"] is None else int(value["scatter_px"]) // 2)
+
+
+def select_observations(aligned, light, saturated=None, *, method=DEFAULT_METHOD, **params):
+    """Data selection on one block: ``valid`` (D, L, ...) bool.
+
+    Parameters
+    ----------
+    aligned : (D, L, 3, ...) float
+        White-normalised values in the painting frame, NaN where uncovered.
+    light : (D, L, 3)
+        Unit light vectors in the painting frame.
+    saturated : (D, L, ...) bool, optional
+    method : {"lambertian", "ratio"}
+    **params
+        Parameters of the method (``lambertian_select``, ``ratio_select``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> select_observations(np.ones((8, 2, 3, 1, 1)), np.zeros((8, 2, 3)), method="median")
+    Traceback (most recent call last):
+    ...
+    paintscan_dask.errors.ChoiceError: selection method 'median': choose one of 'ratio', 'lambertian'
+    """
+    check_method(method, params)
+    return METHODS[method](aligned, light, saturated, **params)
+
+
+def check_method(method, params):
+    """Refuse an unknown method or parameter, naming the valid ones."""
+    check_choice("selection method", method, tuple(METHODS))
+    accepted = [p.name for p in inspect.signature(METHODS[method]).parameters.values() if p.kind is p.KEYWORD_ONLY]
+    unknown = sorted(set(params) - set(accepted))
+    if unknown:
+        raise PaintscanError(f"method {method!r} has no parameter(s) {', '.join(unknown)}; "
+                             f"it takes: {', '.join(accepted)}")
