@@ -92,7 +92,12 @@ def generate() -> str:
     """The whole text of docs/api.md."""
     if str(ROOT) not in sys.path:
         sys.path.insert(0, str(ROOT))
-    sections = [module_section(name) for name in public_modules()]
+    import numpy as np
+
+    # default values that are arrays print the same whatever print options a caller (or a test) has set
+    with np.printoptions(precision=8, threshold=1000, edgeitems=3, linewidth=75, suppress=False, sign="-",
+                         floatmode="maxprec", legacy=False):
+        sections = [module_section(name) for name in public_modules()]
     return HEADER + "\n" + "\n".join(sections)
 
 

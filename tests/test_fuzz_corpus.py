@@ -4,6 +4,7 @@ recorded, a clean refusal naming the file or a correct ingest (``scanset_fuzzing
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,12 @@ import scanset_fuzzing as harness
 CORPUS = Path(__file__).parent / "fuzz_corpus"
 CASES = [(target.name, path.stem) for target in sorted(CORPUS.iterdir()) if target.is_dir()
          for path in sorted(target.glob("*.bin"))]
+
+
+def stable(outcome: str) -> str:
+    """The ending without the damaged window and the codec's words: ingest reads windows in parallel, so
+    which damaged window of a file is met first depends on the threads."""
+    return re.sub(r"damaged pixel data in rows .*", "damaged pixel data", outcome)
 
 
 @pytest.fixture(scope="module")
@@ -27,4 +34,4 @@ def test_the_corpus_covers_every_target():
 @pytest.mark.parametrize("target, name", CASES)
 def test_a_kept_input_ends_as_recorded(seed, target, name):
     expected = json.loads((CORPUS / target / "outcomes.json").read_text())[name]
-    assert harness.check(seed, target, (CORPUS / target / f"{name}.bin").read_bytes()) == expected
+    assert stable(harness.check(seed, target, (CORPUS / target / f"{name}.bin").read_bytes())) == stable(expected)

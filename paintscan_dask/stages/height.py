@@ -29,15 +29,20 @@ from __future__ import annotations
 import dask
 import dask.array as da
 import numpy as np
+import xarray as xr
+import zarr
 from dask.base import tokenize
 
 from paintscan_dask.chunking import axis_depths, stored_chunks, with_halo_blocks
+from paintscan_dask.io import archive as archive_io
+from paintscan_dask.io.blockstore import store_blocks
 from paintscan_dask.kernels.integration import (DEFAULT_MAX_SLOPE_DEG, DEFAULT_ROBUST_ITERATIONS,
                                                 DEFAULT_WEIGHT_FLOOR, bilinear_at, block_mean, coarse_height,
                                                 dct_poisson, fine_part, gradients_from_normals, hole_free,
                                                 pinned_window, residual_scale_um, robust_poisson, upsample)
 from paintscan_dask.kernels.laser_fusion import LASER_FUSIONS, coarse_target
 from paintscan_dask.parameters import Choice, Integer, Number, check_choice
+from paintscan_dask.stages.observations import stored
 
 DEFAULT_OVERLAP = 128
 """Halo of every tile (px): at 4096 x 4096 px in chunks of 1024 the tiles agree with one global solve
@@ -60,12 +65,7 @@ def run(scanset, archive, *, progress=None, overlap: int = DEFAULT_OVERLAP,
         max_slope_deg: float = DEFAULT_MAX_SLOPE_DEG, robust_iterations: int = DEFAULT_ROBUST_ITERATIONS,
         weight_floor: float = DEFAULT_WEIGHT_FLOOR, relief_gain: float | None = None) -> None:
     """Stage ``height``: ``height`` (y, x) um, integrated from ``normal`` and fused with the laser points."""
-    import xarray as xr
-    import zarr
 
-    from paintscan_dask.io import archive as archive_io
-    from paintscan_dask.io.blockstore import store_blocks
-    from paintscan_dask.stages.observations import stored
 
     group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
     normal = stored(group, "normal")

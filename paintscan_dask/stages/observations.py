@@ -17,6 +17,7 @@ from paintscan_dask.io.blockstore import PROGRESS_GROUP
 from paintscan_dask.chunking import halo_blocks
 from paintscan_dask.errors import ArchiveError
 from paintscan_dask.model.instrument import response_matrix
+from paintscan_dask.stages.warp import aligned_cube
 
 
 @dataclass(frozen=True)
@@ -48,7 +49,6 @@ def observations(archive, *, chunk: int | None = None) -> Observations:
     ``chunk`` is the painting-frame chunk of a lazily recomputed ``aligned``;
     by default that of ``valid``.
     """
-    from paintscan_dask.stages.warp import aligned_cube
 
     group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
     valid = stored(group, "valid")

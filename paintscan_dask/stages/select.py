@@ -16,6 +16,7 @@ from paintscan_dask.kernels.selection import (DEFAULT_METHOD, METHODS, check_met
                                               select_observations)
 from paintscan_dask.parameters import Choice, Integer, Number
 from paintscan_dask.stages.observations import is_stored, stored_with_halo
+from paintscan_dask.stages.warp import aligned_cube, saturated_cube
 
 PARAMETERS = {"method": Choice(*METHODS), "threshold": Number(above=0, optional=True),
               "dark": Number(minimum=0, maximum=1), "halo": Number(minimum=0, optional=True),
@@ -90,7 +91,6 @@ def valid_of_haloed(aligned, saturated, light, depth, *, method=DEFAULT_METHOD, 
 
 def _aligned_and_saturated(archive):
     """aligned, saturated (dask), light, and whether the first two are stored (else the warp's defaults)."""
-    from paintscan_dask.stages.warp import aligned_cube, saturated_cube
 
     group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
     light = np.asarray(group["light"][...])
