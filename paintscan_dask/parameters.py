@@ -131,6 +131,19 @@ class Choice:
 
 
 @dataclass(frozen=True)
+class Flag:
+    """Yes or no: YAML ``true`` or ``false``."""
+
+    def describe(self) -> str:
+        return "true or false"
+
+    def check(self, value):
+        if not isinstance(value, bool):
+            raise ValueError(self.describe())
+        return value
+
+
+@dataclass(frozen=True)
 class Numbers:
     """A list of numbers > 0, one per band (``per_band``, checked against the scan set by ``check_bands``);
     a single number for all too when ``scalar``."""

@@ -35,7 +35,7 @@ import yaml
 
 from paintscan_dask.io import archive as archive_io
 from paintscan_dask import parameters
-from paintscan_dask.stages import height, ingest, normals, reflectance, register, select, warp
+from paintscan_dask.stages import estimate, height, ingest, normals, reflectance, register, select, warp
 from paintscan_dask.errors import ArchiveError, InternalError, PaintscanError, StageError
 from paintscan_dask.runlog import TRACE_LOGGER, run_log
 from paintscan_dask.io.scanset import SCANSET_FILE, ScanSet, load_scanset
@@ -53,7 +53,9 @@ class Stage:
     requires: tuple = ()  # stages whose outputs it reads
     uses: tuple = ()  # stages whose outputs it reads when the archive has them (else it recomputes them)
     outputs: tuple = ()  # variables written block by block (``blockstore``): reset when it runs afresh
+    optional: tuple = ()  # variables it writes with some parameters only: reset too, not expected
     rules: tuple = ()  # (holds, text): how its parameters must agree with each other (``parameters.check``)
+    provides: tuple = ()  # stages whose outputs it writes too: a stage that reads those can read this one
 
 
 STAGES = {
@@ -65,6 +67,9 @@ STAGES = {
                      outputs=("normal", "albedo")),
     "reflectance": Stage(reflectance.run, reflectance.PARAMETERS, requires=("select", "normals"),
                          uses=("warp",), outputs=("reflectance", "rgb")),
+    "estimate": Stage(estimate.run, estimate.PARAMETERS, requires=("register",),
+                      outputs=("valid", "normal", "albedo", "reflectance", "rgb"), optional=("aligned", "saturated"),
+                      provides=("select", "normals", "reflectance")),
     "height": Stage(height.run, height.PARAMETERS, requires=("normals",), outputs=("height",),
                     rules=height.PARAMETER_RULES),
 }
@@ -282,10 +287,13 @@ def plan(workflow: Workflow, records: dict, *, selected=None, redo_from: str | N
         stage = STAGES[name]
         inputs = {}
         for dep in stage.requires + stage.uses:
-            if dep in identities:
-                inputs[dep] = identities[dep]
-            elif records.get(dep, {}).get("status") == "complete" and "identity" in records[dep]:
-                inputs[dep] = records[dep]["identity"]
+            providers = [dep] + [other for other, spec in STAGES.items() if dep in spec.provides]
+            finished = [p for p in providers if records.get(p, {}).get("status") == "complete" and "identity" in records[p]]
+            ran = [p for p in providers if p in identities]
+            if ran:
+                inputs[ran[-1]] = identities[ran[-1]]
+            elif finished:
+                inputs[finished[0]] = records[finished[0]]["identity"]
             elif dep in stage.requires:
                 raise PaintscanError(f"stage {name} reads what stage {dep} writes: add {dep} to the workflow "
                                      "or run it on this archive first")
@@ -367,7 +375,7 @@ def _run_stage(step: Step, scanset: ScanSet, archive: Path, progress) -> None:
                 _record(archive, name, status=STALE)
         _record(archive, step.stage, status=RESETTING, params=step.params, identity=step.identity,
                 inputs=step.inputs)
-        archive_io.forget(archive, stage.outputs)
+        archive_io.forget(archive, stage.outputs + stage.optional)
     log.info("%s: %s", step.stage, "resuming" if step.action == "resume" else "running")
     _record(archive, step.stage, status="running", started=archive_io.now_iso(), params=step.params,
             identity=step.identity, inputs=step.inputs, error=None)

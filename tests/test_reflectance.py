@@ -346,8 +346,8 @@ def test_dask_layer_measures_the_noise_when_not_given(H, small_prior):
     _, aligned, valid, normal, light = scene(H)
     cube = da.from_array(aligned, chunks=(8, 2, 3, 7, 6))
     lazy = stage.reflectance(cube, valid, normal, light, H, method="wiener", prior=small_prior)
-    direct = stage.noise_model_dask(cube, valid, normal, light, 45.0, max_blocks=100).variance
-    np.testing.assert_allclose(direct, shading.noise_variance(aligned, valid, normal, light, 45.0), rtol=0.3)
+    direct = stage.noise_model_dask(cube, valid, normal, light, 45.0).variance  # one window: the whole 13 x 11
+    np.testing.assert_allclose(direct, shading.noise_variance(aligned, valid, normal, light, 45.0), rtol=1e-12)
     assert lazy.compute().shape == (N_WL, 13, 11)
 
 

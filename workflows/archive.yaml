@@ -6,8 +6,5 @@ stages:
   ingest:
     chunk: 1024        # rows and columns of a chunk of raw (docs/performance.md)
   register: {}
-  warp: {}             # stores aligned (float16), so that select, normals and reflectance do not warp again
-  select: {}
-  normals: {}
-  reflectance: {}
+  estimate: {}       # warp, select, normals and reflectance in one pass; aligned is not stored
   height: {}

@@ -10,8 +10,5 @@ stages:
     chunk: 1024        # rows and columns of a chunk of the binned raw
     bin: 4             # area mean of 4 x 4 scan pixels per archive pixel
   register: {}
-  warp: {}
-  select: {}
-  normals: {}
-  reflectance: {}
+  estimate: {}       # warp, select, normals and reflectance in one pass; aligned is not stored
   height: {}

@@ -202,3 +202,51 @@ def store_parts(source: da.Array, archive, parts: dict, *, progress=None) -> int
             with progress():
                 dask.compute(*batch)
     return len(todo)
+
+
+def _write_window(compute, archive: str, ys: slice, xs: slice, index: tuple, y_axes: dict) -> bool:
+    outputs = compute(ys, xs)
+    for variable, axis in y_axes.items():
+        target = _writable(archive, variable)
+        target[(slice(None),) * axis + (ys, xs)] = np.asarray(outputs[variable]).astype(target.dtype, copy=False)
+    for variable, axis in y_axes.items():  # only once every variable is written
+        done = _writable(archive, _marker_path(variable))
+        done[(slice(None),) * axis + tuple(slice(i, i + 1) for i in index)] = True
+    return True
+
+
+def store_windows(compute, archive, y_axes: dict, spatial_chunks, *, progress=None) -> int:
+    """Run ``compute(ys, xs)`` on every block of a (y, x) grid, writing what it returns; skips finished blocks.
+
+    For a stage whose one task per block makes several variables of different dtypes and
+    shapes. ``y_axes`` maps each variable to the index of its y axis (x follows it; every other
+    axis is written whole); ``compute`` returns ``{variable: block}`` for each of them.
+    ``spatial_chunks`` are the (y, x) block sizes, aligned with every variable's Zarr chunks. The
+    markers have each variable's block grid (its other axes one block), as after ``store_parts``.
+
+    Returns
+    -------
+    int
+        How many blocks were computed.
+    """
+    archive = str(Path(archive).resolve())
+    done = np.ones(tuple(len(c) for c in spatial_chunks), dtype=bool)
+    for variable, axis in y_axes.items():
+        target = zarr.open_array(archive, path=variable, mode="r")
+        chunks = tuple((n,) for n in target.shape)
+        chunks = chunks[:axis] + tuple(spatial_chunks) + chunks[axis + 2:]
+        check_alignment(chunks, target)
+        done &= finished_blocks(archive, variable, chunks).reshape(done.shape)
+    edges = block_edges(spatial_chunks)
+    shared = dask.delayed(compute, pure=True)  # one key for the function and what it holds (a prior, ...)
+    todo = [dask.delayed(_write_window, pure=False)(shared, archive, slice(edges[0][i], edges[0][i + 1]),
+                                                    slice(edges[1][j], edges[1][j + 1]), (i, j), dict(y_axes))
+            for i, j in zip(*np.nonzero(~done))]
+    for start in range(0, len(todo), MAX_BLOCKS_PER_COMPUTE):
+        batch = todo[start:start + MAX_BLOCKS_PER_COMPUTE]
+        if progress is None:
+            dask.compute(*batch)
+        else:
+            with progress():
+                dask.compute(*batch)
+    return len(todo)

@@ -19,6 +19,15 @@ from paintscan_dask.stages.observations import observations
 PARAMETERS = {"albedo_model": Choice(*ALBEDO_MODELS), "min_rcond": Number(above=0, below=1),
               "refine": Integer(minimum=0, maximum=20)}
 
+NORMAL_DIMS = ("component", "y", "x")
+ALBEDO_ATTRS = {"units": "1", "long_name": "photometric-stereo albedo (white lamp)"}
+COORDS = {"component": ("component", np.array(COMPONENTS, dtype=object), {"long_name": "vector component"})}
+
+
+def normal_attrs(albedo_model: str) -> dict:
+    return {"units": "1", "long_name": "unit surface normal (x right, y down, z toward the sensor)",
+            "albedo_model": albedo_model}
+
 
 def run(scanset, archive, *, progress=None, albedo_model: str = "per_lamp",
         min_rcond: float = DEFAULT_MIN_RCOND, refine: int = 3) -> None:
@@ -27,15 +36,8 @@ def run(scanset, archive, *, progress=None, albedo_model: str = "per_lamp",
     weights = luminance_weights(obs.H, n_lamps=obs.light.shape[1])
     normal, albedo = normals_dask(obs.aligned, obs.valid, obs.light, weights=weights, albedo_model=albedo_model,
                                   min_rcond=min_rcond, refine=refine)
-    template = xr.Dataset(
-        {
-            "normal": (("component", "y", "x"), normal,
-                       {"units": "1", "long_name": "unit surface normal (x right, y down, z toward the sensor)",
-                        "albedo_model": albedo_model}),
-            "albedo": (("y", "x"), albedo, {"units": "1", "long_name": "photometric-stereo albedo (white lamp)"}),
-        },
-        coords={"component": ("component", np.array(COMPONENTS, dtype=object), {"long_name": "vector component"})},
-    )
+    template = xr.Dataset({"normal": (NORMAL_DIMS, normal, normal_attrs(albedo_model)),
+                           "albedo": (("y", "x"), albedo, ALBEDO_ATTRS)}, coords=COORDS)
     archive_io.declare(archive, template, {"normal": stored_chunks(normal.chunks),
                                            "albedo": stored_chunks(albedo.chunks)})
     store_parts(da.concatenate([normal, albedo[None]], axis=0).rechunk({0: 4}), archive,

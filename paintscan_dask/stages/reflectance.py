@@ -84,33 +84,53 @@ class NoiseModel(NamedTuple):
     """d0 per band (``prior_dof_of``): the weight of sigma^2 against a pixel's own spread."""
 
 
-def noise_model_dask(aligned, valid, normal=None, light=None, incidence_deg=DEFAULT_INCIDENCE_DEG, *,
-                     min_shading=MIN_SHADING, max_blocks=16) -> NoiseModel:
-    """sigma^2 and d0 of a dask cube from up to ``max_blocks`` evenly spread spatial chunks (computes).
+NOISE_WINDOWS_PER_SIDE = 4
+NOISE_WINDOW_PX = 128
+"""The noise model is measured on ``NOISE_WINDOWS_PER_SIDE``^2 windows of this side, evenly spread
+(``sample_windows``): 262 144 pixels, each giving one residual variance per band."""
 
-    Both from the residual variances of all pixels of the chosen chunks; a painting's noise
-    statistics do not need every pixel, and this keeps the pass to a few chunks.
+
+def sample_windows(rows: int, cols: int, *, per_side=NOISE_WINDOWS_PER_SIDE, size=NOISE_WINDOW_PX) -> list:
+    """(ys, xs) slices of windows evenly spread over a painting; one window per axis if it is too short.
+
+    >>> [(ys.start, ys.stop, xs.start, xs.stop) for ys, xs in sample_windows(300, 1000, per_side=2, size=100)]
+    [(0, 300, 200, 300), (0, 300, 700, 800)]
     """
-    aligned, valid, normal, ych, xch = _stack_inputs(aligned, valid, normal)
-    light = np.asarray(light, dtype=np.float64)
-    blocks = [(i, j) for i in range(len(ych)) for j in range(len(xch))]
-    pick = np.unique(np.linspace(0, len(blocks) - 1, min(max_blocks, len(blocks))).round().astype(int))
+    def spans(length):
+        if per_side * size >= length:
+            return [slice(0, length)]
+        centres = (np.arange(per_side) + 0.5) * length / per_side
+        return [slice(int(s), int(s) + size) for s in np.clip(np.round(centres - size / 2), 0, length - size)]
 
-    def part(a, v, n):
-        return residual_variances(a, v[:, :, 0], n[0, 0], light, incidence_deg, min_shading=min_shading)
+    return [(ys, xs) for ys in spans(rows) for xs in spans(cols)]
 
-    tasks = []
-    for b in pick:
-        i, j = blocks[b]
-        tasks.append(dask.delayed(part)(aligned.blocks[:, :, :, i, j], valid.blocks[:, :, :, i, j],
-                                        normal.blocks[:, :, :, i, j]))
-    parts = dask.compute(*tasks)
+
+def noise_model_of(parts) -> NoiseModel:
+    """sigma^2 and d0 from ``residual_variances`` of some windows: a list of (s2, dof) pairs."""
     s2, dof = (np.concatenate([p[k] for p in parts], axis=1) for k in range(2))
     model = NoiseModel(noise_variance_of(s2, dof), prior_dof_of(s2, dof))
     if not np.all(np.isfinite(model.variance)):
         raise PaintscanError("noise: some band has no pixel with two usable observations in the sampled "
-                             "chunks; pass noise= (sigma^2 per band) explicitly")
+                             "windows; pass noise= (sigma^2 per band) explicitly")
     return model
+
+
+def noise_model_dask(aligned, valid, normal=None, light=None, incidence_deg=DEFAULT_INCIDENCE_DEG, *,
+                     min_shading=MIN_SHADING) -> NoiseModel:
+    """sigma^2 and d0 of a dask cube from the windows of ``sample_windows`` (computes them).
+
+    Both from the residual variances of all pixels of the windows: a painting's noise
+    statistics do not need every pixel, and this keeps the pass to a few windows.
+    """
+    aligned, valid, normal, _, _ = _stack_inputs(aligned, valid, normal)
+    light = np.asarray(light, dtype=np.float64)
+
+    def part(a, v, n):
+        return residual_variances(a, v[:, :, 0], n[0, 0], light, incidence_deg, min_shading=min_shading)
+
+    tasks = [dask.delayed(part)(aligned[..., ys, xs], valid[..., ys, xs], normal[..., ys, xs])
+             for ys, xs in sample_windows(*aligned.shape[-2:])]
+    return noise_model_of(dask.compute(*tasks))
 
 
 def noise_or_measured(noise, noise_dof, aligned, valid, normal, light, incidence_deg, *, min_shading=MIN_SHADING):
@@ -120,6 +140,18 @@ def noise_or_measured(noise, noise_dof, aligned, valid, normal, light, incidence
         noise = measured.variance if noise is None else noise
         noise_dof = measured.dof if noise_dof is None else noise_dof
     return noise, noise_dof
+
+
+def checked_noise_dof(noise_dof, bands: int) -> np.ndarray:
+    """d0 per band as a (bands,) float64 array, refusing what is not a number or list of numbers > 0."""
+    try:
+        noise_dof = np.broadcast_to(np.asarray(noise_dof, dtype=np.float64), (bands,))
+    except ValueError:
+        raise PaintscanError(f"noise_dof must be a number or {bands} numbers (inf: no moderation), "
+                             f"got {noise_dof!r}") from None
+    if np.any(np.isnan(noise_dof) | (noise_dof <= 0)):
+        raise PaintscanError(f"noise_dof must be > 0 (inf: no moderation), got {noise_dof.tolist()}")
+    return noise_dof
 
 
 def reflectance(aligned, valid, normal, light, H, *, incidence_deg=DEFAULT_INCIDENCE_DEG,
@@ -165,13 +197,7 @@ def reflectance(aligned, valid, normal, light, H, *, incidence_deg=DEFAULT_INCID
     noise, noise_dof = noise_or_measured(noise, noise_dof, aligned, valid[:, :, 0], normal[0, 0], light,
                                          incidence_deg, min_shading=min_shading)
     noise = check_noise(noise, l * c)
-    try:
-        noise_dof = np.broadcast_to(np.asarray(noise_dof, dtype=np.float64), (l * c,))
-    except ValueError:
-        raise PaintscanError(f"noise_dof must be a number or {l * c} numbers (inf: no moderation), "
-                             f"got {noise_dof!r}") from None
-    if np.any(np.isnan(noise_dof) | (noise_dof <= 0)):
-        raise PaintscanError(f"noise_dof must be > 0 (inf: no moderation), got {noise_dof.tolist()}")
+    noise_dof = checked_noise_dof(noise_dof, l * c)
     prior = as_prior(prior)
 
     metric_noise = noise / d  # a pixel seen in every direction: one set of local-wiener cells for all tiles
@@ -235,10 +261,17 @@ def run(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, noise=
     store_blocks(estimate, archive, "reflectance", progress=progress)
 
     preview = rgb_preview(stored(zarr.open_group(str(archive), mode="r", use_consolidated=False), "reflectance"))
+    declare_rgb(archive, preview.chunks[:2])
+    store_blocks(preview, archive, "rgb", progress=progress)
+
+
+def declare_rgb(archive, spatial_chunks) -> None:
+    """Declare ``rgb`` (y, x, rgb_channel) uint8 of the painting, chunked ``spatial_chunks`` (y, x)."""
+    shape = tuple(sum(c) for c in spatial_chunks) + (3,)
+    preview = da.zeros(shape, dtype=RGB_DTYPE, chunks=tuple(spatial_chunks) + ((3,),))
     template = xr.Dataset(
         {"rgb": (("y", "x", "rgb_channel"), preview,
                  {"units": "1", "long_name": "sRGB preview under D65 (CIE 1931 2 degree), 8-bit"})},
         coords={"rgb_channel": ("rgb_channel", np.array(CHANNELS, dtype=object), {"long_name": "sRGB channel"})},
     )
     archive_io.declare(archive, template, {"rgb": stored_chunks(preview.chunks)})
-    store_blocks(preview, archive, "rgb", progress=progress)

@@ -46,13 +46,20 @@ def run(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, thresh
                                 light, depth, method=method, **params)
     else:
         valid = valid_cube(aligned, light, saturated, method=method, **params)
-    effective = {name: p.default for name, p in inspect.signature(METHODS[method]).parameters.items()
-                 if p.kind is p.KEYWORD_ONLY} | params
-    attrs = {"units": "1", "long_name": "observation kept by data selection", "method": method,
-             **{k: v if isinstance(v, str) else float(v) for k, v in effective.items() if v is not None}}
-    template = xr.Dataset({"valid": (("direction", "lamp", "y", "x"), valid, attrs)})
+    template = xr.Dataset({"valid": (DIMS, valid, valid_attrs(method, params))})
     archive_io.declare(archive, template, {"valid": stored_chunks(valid.chunks)})
     store_blocks(valid, archive, "valid", progress=progress)
+
+
+DIMS = ("direction", "lamp", "y", "x")
+
+
+def valid_attrs(method: str, params: dict) -> dict:
+    """Attributes of ``valid``: the method and every parameter it ran with, defaults included."""
+    effective = {name: p.default for name, p in inspect.signature(METHODS[method]).parameters.items()
+                 if p.kind is p.KEYWORD_ONLY} | params
+    return {"units": "1", "long_name": "observation kept by data selection", "method": method,
+            **{k: v if isinstance(v, str) else float(v) for k, v in effective.items() if v is not None}}
 
 
 def valid_cube(aligned, light, saturated=None, *, method=DEFAULT_METHOD, **params) -> da.Array:

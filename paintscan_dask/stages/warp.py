@@ -32,6 +32,16 @@ digit, and ``aligned`` takes 222 instead of 511 MB at the same speed (docs/perfo
 that read it compute in float32 or float64."""
 DEFAULT_CHUNK = 512
 
+ALIGNED_DIMS = ("direction", "lamp", "channel", "y", "x")
+SATURATED_DIMS = ("direction", "lamp", "y", "x")
+SATURATED_ATTRS = {"units": "1", "long_name": "the warp touched a scan pixel at full scale"}
+
+
+def aligned_attrs(kernel: str) -> dict:
+    return {"units": "1", "long_name": "white-normalised values (units of H s), painting frame; NaN where uncovered",
+            "interpolation": kernel}
+
+
 PARAMETERS = {"kernel": Choice(*KERNELS), "chunk": Integer(minimum=1, maximum=16384), "dtype": Choice(*DTYPES)}
 
 
@@ -46,30 +56,40 @@ def _archive_inputs(archive):
     return archive, np.asarray(group["affine"][...]), signal.reshape(n_lamp, 3), (n_dir, n_lamp, rows, cols)
 
 
+def warped_window(archive, affines, signal, scan_shape, rows: slice, cols: slice, kernel=DEFAULT_KERNEL):
+    """``aligned`` (D, L, 3, h, w) float32 and ``saturated`` (D, L, h, w) of one painting-frame window.
+
+    Reads only the windows of ``raw`` and ``white_raw`` the window's corners map to; the inputs are
+    those of ``_archive_inputs``. Each output pixel depends on its own coordinates only, so any
+    window gives the same values at the same pixels.
+    """
+    raw = zarr.open_array(archive, path="raw", mode="r")
+    white = zarr.open_array(archive, path="white_raw", mode="r")
+    per_direction = white.ndim == 5
+    rhos, sats = [], []
+    for j, affine in enumerate(affines):
+        def read_raw(r0, r1, c0, c1, j=j):
+            return raw[j, :, :, r0:r1, c0:c1]
+
+        def read_white(r0, r1, c0, c1, j=j):
+            return white[j, :, :, r0:r1, c0:c1] if per_direction else white[:, :, r0:r1, c0:c1]
+
+        rho, sat = warp_block(read_raw, read_white, signal, affine, rows, cols, scan_shape, kernel=kernel)
+        rhos.append(rho)
+        sats.append(sat)
+    return np.stack(rhos), np.stack(sats)
+
+
 def _block_function(archive, affines, signal, scan_shape, kernel, dtype, what):
     def block(block_info=None):
         (y0, y1), (x0, x1) = block_info[None]["array-location"][-2:]
-        raw = zarr.open_array(archive, path="raw", mode="r")
-        white = zarr.open_array(archive, path="white_raw", mode="r")
-        per_direction = white.ndim == 5
-        rhos, sats = [], []
-        for j, affine in enumerate(affines):
-            def read_raw(r0, r1, c0, c1, j=j):
-                return raw[j, :, :, r0:r1, c0:c1]
-
-            def read_white(r0, r1, c0, c1, j=j):
-                return white[j, :, :, r0:r1, c0:c1] if per_direction else white[:, :, r0:r1, c0:c1]
-
-            rho, sat = warp_block(read_raw, read_white, signal, affine, slice(y0, y1), slice(x0, x1),
-                                  scan_shape, kernel=kernel)
-            rhos.append(rho)
-            sats.append(sat)
+        rho, sat = warped_window(archive, affines, signal, scan_shape, slice(y0, y1), slice(x0, x1), kernel)
         if what == "aligned":
-            return np.stack(rhos).astype(dtype)
+            return rho.astype(dtype)
         if what == "saturated":
-            return np.stack(sats)
+            return sat
         # "warped": both in one cube, saturation (exactly 0 or 1) as channel 3
-        return np.concatenate([np.stack(rhos), np.stack(sats)[:, :, None]], axis=2).astype(dtype)
+        return np.concatenate([rho, sat[:, :, None]], axis=2).astype(dtype)
     return block
 
 
@@ -124,13 +144,8 @@ def run(scanset, archive, *, progress=None, kernel: str = DEFAULT_KERNEL, chunk:
     check_choice("kernel", kernel, KERNELS)
     aligned = aligned_cube(archive, kernel=kernel, chunk=chunk, dtype=dtype)
     saturated = saturated_cube(archive, kernel=kernel, chunk=chunk)
-    template = xr.Dataset({
-        "aligned": (("direction", "lamp", "channel", "y", "x"), aligned,
-                    {"units": "1", "long_name": "white-normalised values (units of H s), painting frame; "
-                                                "NaN where uncovered", "interpolation": kernel}),
-        "saturated": (("direction", "lamp", "y", "x"), saturated,
-                      {"units": "1", "long_name": "the warp touched a scan pixel at full scale"}),
-    })
+    template = xr.Dataset({"aligned": (ALIGNED_DIMS, aligned, aligned_attrs(kernel)),
+                           "saturated": (SATURATED_DIMS, saturated, SATURATED_ATTRS)})
     archive_io.declare(archive, template, {"aligned": stored_chunks(aligned.chunks),
                                            "saturated": stored_chunks(saturated.chunks)})
     both = _cube(archive, "warped", kernel, chunk, dtype)
