@@ -93,7 +93,7 @@ def scanset_dir(tmp_path):
 PAINTING_SHAPE = (263, 300)
 PAINTING_SEED = 11
 CHUNK = 131
-RUN_OPTIONS = tuple(arg for stage in ("ingest", "warp") for arg in ("--set", f"{stage}.chunk={CHUNK}"))
+RUN_OPTIONS = tuple(arg for stage in ("ingest", "estimate") for arg in ("--set", f"{stage}.chunk={CHUNK}"))
 """The default workflow with 131 px chunks: every stage of the 263 x 300 px painting writes several blocks,
 the last row of them 1 px tall and the last column 38 px wide."""
 

@@ -11,6 +11,7 @@ import xarray as xr
 from paintscan_dask.io.blockstore import PROGRESS_GROUP
 from paintscan_dask.pipeline import load_workflow, run
 from paintscan_dask.simulate import simulate_scanset
+from paintscan_dask.stages.observations import observations
 
 SHAPE = (157, 190)
 CHUNK = 64
@@ -62,13 +63,29 @@ def test_one_pass_equals_the_stages_one_after_the_other(painting, registered, st
     assert np.isfinite(fused.reflectance.values).mean() > 0.3  # the painting's pixels, not only fill values
 
 
-def test_an_interrupted_pass_goes_on_from_its_finished_blocks(painting, registered, stepwise, tmp_path):
+@pytest.fixture(scope="module")
+def one_pass(painting, registered, tmp_path_factory):
+    """The default: estimate without storing aligned."""
+    archive = tmp_path_factory.mktemp("one_pass") / "archive.zarr"
+    assert "aligned" not in _one_pass(painting, registered, archive)
+    return archive
+
+
+def test_readers_recompute_the_observations_it_did_not_store(one_pass, stepwise):
+    obs = observations(one_pass)
+    assert obs.aligned.dtype == np.float16  # the warp's default dtype
+    lazy = observations(one_pass, dtype="float32").aligned
+    np.testing.assert_array_equal(lazy.compute(), stepwise.aligned.values)
+    np.testing.assert_array_equal(obs.valid.compute(), stepwise.valid.values)
+
+
+def test_an_interrupted_pass_goes_on_from_its_finished_blocks(painting, one_pass, stepwise, tmp_path):
     """A rerun computes only the blocks not marked written: here every block's data is wiped and one
     block's markers are cleared, so only that block comes back."""
     import zarr
 
     archive = tmp_path / "fused.zarr"
-    assert "aligned" not in _one_pass(painting, registered, archive)
+    shutil.copytree(one_pass, archive)
     group = zarr.open_group(str(archive), mode="r+")
     for name in PER_PIXEL:
         y = stepwise[name].dims.index("y")

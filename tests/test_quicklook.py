@@ -149,7 +149,8 @@ def test_quicklook_archive_has_the_binned_grid_in_mm(quicklook):
     rows, cols = binned_length(full.sizes["y"], FACTOR), binned_length(full.sizes["x"], FACTOR)
     assert (ql.sizes["y"], ql.sizes["x"]) == (rows, cols) == (132, 150)  # 263 x 300 px binned by 2
     assert ql.raw.shape == full.raw.shape[:3] + (rows, cols)
-    for name in ("aligned", "valid", "reflectance", "normal", "albedo", "height", "rgb"):
+    assert "aligned" not in ql
+    for name in ("valid", "reflectance", "normal", "albedo", "height", "rgb"):
         assert (ql[name].sizes["y"], ql[name].sizes["x"]) == (rows, cols), name
     assert ql.attrs["pixel_pitch_mm"] == pytest.approx(FACTOR * full.attrs["pixel_pitch_mm"], rel=1e-12)
     # binned pixel (r, c) is centred on full-resolution pixel (N r, N c): the same mm

@@ -51,6 +51,10 @@ def _one_line(stderr: str) -> str:
 
 
 @pytest.mark.parametrize("setting, message", [
+    ("estimate.kernel=cubicc", "stage estimate: parameter kernel='cubicc' is not allowed; give one of 'linear', "
+                               "'cubic', 'quintic'"),
+    ("estimate.store_aligned=yes please", "stage estimate: parameter store_aligned='yes please' is not allowed; "
+                                          "give true or false"),
     ("warp.kernel=cubicc", "stage warp: parameter kernel='cubicc' is not allowed; give one of 'linear', 'cubic', "
                            "'quintic'"),
     ("height.overlap=63", "stage height: parameter overlap=63 is not allowed; give an even whole number from 0 to 4096"),
@@ -61,8 +65,9 @@ def _one_line(stderr: str) -> str:
     ("ingest.bin=0", "stage ingest: parameter bin=0 is not allowed; give a whole number >= 1"),
 ])
 def test_a_bad_parameter_is_refused_when_the_workflow_loads(setting, message):
+    workflow = "archive" if setting.split(".")[0] in load_workflow("archive").stages else "stepwise"
     with pytest.raises(PaintscanError) as refused:
-        load_workflow("archive", overrides=[setting])
+        load_workflow(workflow, overrides=[setting])
     assert str(refused.value).startswith(message) and "\n" not in str(refused.value)
 
 
@@ -70,17 +75,17 @@ def test_a_bad_parameter_is_refused_in_one_line_before_anything_is_written(full_
     archive = _copy(full_run, tmp_path)
     before = _files(archive)
     for target in (archive, tmp_path / "new.zarr"):
-        result = _run(full_run, target, "--set", "warp.kernel=cubicc")
+        result = _run(full_run, target, "--set", "estimate.kernel=cubicc")
         assert result.returncode == 2
-        assert _one_line(result.stderr).startswith("paintscan: error: stage warp: parameter kernel='cubicc' is not "
-                                                   "allowed; give one of 'linear', 'cubic', 'quintic'")
+        assert _one_line(result.stderr).startswith("paintscan: error: stage estimate: parameter kernel='cubicc' is "
+                                                   "not allowed; give one of 'linear', 'cubic', 'quintic'")
     assert _files(archive) == before
     assert not (tmp_path / "new.zarr").exists()
 
 
 def test_every_stage_parameter_has_a_check_that_its_default_passes():
     for name, stage in STAGES.items():
-        defaults = load_workflow("archive").stages[name]
+        defaults = {**load_workflow("stepwise").stages, **load_workflow("archive").stages}[name]
         assert set(defaults) == set(stage.parameters), name
         for param, spec in stage.parameters.items():
             assert spec.check(defaults[param]) == defaults[param], (name, param)
@@ -90,28 +95,28 @@ def test_a_changed_parameter_reruns_that_stage_and_what_reads_it_and_changing_it
         full_run, tmp_path):
     archive = _copy(full_run, tmp_path)
     first = _records(archive)
-    result = _run(full_run, archive, "--set", "normals.refine=1", quiet=False)
+    result = _run(full_run, archive, "--set", "estimate.refine=1", quiet=False)
     assert result.returncode == 0, result.stderr
-    assert "normals: parameters changed: refine 3 -> 1; rerunning it" in result.stderr
+    assert "estimate: parameters changed: refine 3 -> 1; rerunning it" in result.stderr
     second = _records(archive)
-    rerun = {s for s in STAGES
+    rerun = {s for s in second
              if second[s]["started"] != first[s]["started"] or second[s]["identity"] != first[s]["identity"]}
-    assert rerun == {"normals", "reflectance", "height"}
-    assert all(second[s]["status"] == "complete" for s in STAGES)
+    assert rerun == {"estimate", "height"}
+    assert all(second[s]["status"] == "complete" for s in second)
     result = _run(full_run, archive, quiet=False)  # the defaults again: the archive of the uninterrupted run
     assert result.returncode == 0, result.stderr
-    assert "normals: parameters changed: refine 1 -> 3; rerunning it" in result.stderr
+    assert "estimate: parameters changed: refine 1 -> 3; rerunning it" in result.stderr
     assert_same_archive(full_run.archive, archive)
 
 
 def test_from_reruns_a_stage_and_every_later_one(full_run, tmp_path):
     archive = _copy(full_run, tmp_path)
     first = _records(archive)
-    result = _run(full_run, archive, "--from", "reflectance", quiet=False)
+    result = _run(full_run, archive, "--from", "estimate", quiet=False)
     assert result.returncode == 0, result.stderr
-    assert "reflectance: --from reflectance; rerunning it" in result.stderr
+    assert "estimate: --from estimate; rerunning it" in result.stderr
     second = _records(archive)
-    assert {s for s in STAGES if second[s]["started"] != first[s]["started"]} == {"reflectance", "height"}
+    assert {s for s in second if second[s]["started"] != first[s]["started"]} == {"estimate", "height"}
     assert_same_archive(full_run.archive, archive)
     result = _run(full_run, archive, "--from", "teleport")
     assert result.returncode == 2 and "--from teleport: not a stage of workflow archive" in _one_line(result.stderr)
@@ -174,12 +179,12 @@ def test_a_bug_in_a_stage_is_one_line_with_the_run_log_exit_3(full_run, tmp_path
 
 def test_plan_says_why(full_run, tmp_path):
     records = archive_io.read_attrs(full_run.archive)["paintscan_stages"]
-    workflow = load_workflow("archive", overrides=["warp.chunk=131", "ingest.chunk=131",
-                                                   "warp.dtype=float32"])
+    workflow = load_workflow("archive", overrides=["estimate.chunk=131", "ingest.chunk=131",
+                                                   "estimate.albedo_model=shared"])
     steps = {step.stage: step for step in plan(workflow, records)}
     assert [s for s, step in steps.items() if step.action == "skip"] == ["ingest", "register"]
-    assert steps["warp"].reason == "parameters changed: dtype 'float16' -> 'float32'"
-    assert steps["select"].reason == "input(s) changed: warp"
+    assert steps["estimate"].reason == "parameters changed: albedo_model 'per_lamp' -> 'shared'"
+    assert steps["height"].reason == "input(s) changed: estimate"
     with pytest.raises(Exception, match="reads what stage normals writes"):
         plan(load_workflow(_workflow_file(tmp_path / "h.yaml", "height")), {})
 

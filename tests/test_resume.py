@@ -16,7 +16,7 @@ import pytest
 from paintscan_dask.io import archive as archive_io
 from paintscan_dask import open_archive
 from paintscan_dask.errors import ArchiveError
-from paintscan_dask.pipeline import STAGES, load_workflow, run
+from paintscan_dask.pipeline import load_workflow, run
 
 from conftest import assert_same_archive, make_scanset, paintscan_command
 
@@ -51,7 +51,7 @@ def test_sigkill_during_every_stage_then_rerun_gives_the_uninterrupted_archive(t
     draw = random.Random(KILL_SEED)
     archive = tmp_path / "a.zarr"
     landed = {}
-    for stage in STAGES:
+    for stage in load_workflow().stages:
         fraction = draw.uniform(*KILL_WINDOW)
         for _ in range(4):  # a run slower or faster than the measured one: kill earlier until it lands in STAGE
             victim = subprocess.Popen(full_run.command(archive))

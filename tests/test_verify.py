@@ -61,12 +61,13 @@ def test_deleted_truncated_and_flipped_chunks_are_named(copy, variable, index):
 
 def test_stage_records_must_agree_with_the_data(copy):
     records = archive_io.read_attrs(copy)["paintscan_stages"]
-    records["normals"]["identity"] = "0" * 16  # as if normals had been rerun after reflectance and height
+    records["register"]["identity"] = "0" * 16  # as if register had been rerun after estimate and height
+    records["estimate"]["identity"] = "1" * 16
     archive_io.update_attrs(copy, paintscan_stages=records)
     report = verify_archive(copy)
     assert not report.ok and not report.damaged
-    assert "stage reflectance ran on another normals than the archive holds now (stale)" in report.problems
-    assert "stage height ran on another normals than the archive holds now (stale)" in report.problems
+    assert "stage estimate ran on another register than the archive holds now (stale)" in report.problems
+    assert "stage height ran on another estimate than the archive holds now (stale)" in report.problems
 
 
 def test_an_unfinished_archive_is_not_ok_and_says_which_stage(copy):

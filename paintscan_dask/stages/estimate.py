@@ -158,7 +158,7 @@ def _declare(archive, painting, spatial, store_aligned, aligned_dtype, *, kernel
         return da.zeros(lead + (painting.rows, painting.cols), dtype=dtype, chunks=tuple((n,) for n in lead) + spatial)
 
     variables = {
-        "valid": (select_stage.DIMS, lazy((D, L), bool), select_stage.valid_attrs(selection, select_params)),
+        "valid": (select_stage.DIMS, lazy((D, L), bool), select_stage.valid_attrs(selection, select_params, kernel)),
         "normal": (normals_stage.NORMAL_DIMS, lazy((3,), np.float32), normals_stage.normal_attrs(albedo_model)),
         "albedo": (("y", "x"), lazy((), np.float32), normals_stage.ALBEDO_ATTRS),
         "reflectance": (("wavelength", "y", "x"), lazy((WAVELENGTHS.size,), np.float32), reflectance_attrs),

@@ -1,8 +1,8 @@
 """The painting-frame observations of an archive, for the stages that come after selection.
 
-``aligned`` is read from the archive when the warp stage stored it (every
-block finished), and otherwise recomputed lazily from ``raw`` through the
-registered affines, so a workflow may leave it unstored.
+``aligned`` is read from the archive when a stage stored it (every block
+finished), and otherwise recomputed lazily from ``raw`` through the registered
+affines, so a workflow may leave it unstored (the default one does).
 """
 
 from __future__ import annotations
@@ -16,8 +16,9 @@ import zarr
 from paintscan_dask.io.blockstore import PROGRESS_GROUP
 from paintscan_dask.chunking import halo_blocks
 from paintscan_dask.errors import ArchiveError
+from paintscan_dask.kernels.resampling import DEFAULT_KERNEL
 from paintscan_dask.model.instrument import response_matrix
-from paintscan_dask.stages.warp import aligned_cube
+from paintscan_dask.stages.warp import DEFAULT_DTYPE, aligned_cube
 
 
 @dataclass(frozen=True)
@@ -43,11 +44,12 @@ def stored(group: zarr.Group, name: str) -> da.Array:
     return da.from_zarr(group[name])
 
 
-def observations(archive, *, chunk: int | None = None) -> Observations:
+def observations(archive, *, chunk: int | None = None, dtype: str = DEFAULT_DTYPE) -> Observations:
     """The inputs of the normals, reflectance and height stages.
 
     ``chunk`` is the painting-frame chunk of a lazily recomputed ``aligned``;
-    by default that of ``valid``.
+    by default that of ``valid``. It is interpolated with the kernel ``valid`` records, into ``dtype``
+    (the warp's default, float16, as the stored cube).
     """
 
     group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
@@ -55,7 +57,8 @@ def observations(archive, *, chunk: int | None = None) -> Observations:
     if is_stored(group, "aligned"):
         aligned = da.from_zarr(group["aligned"]).rechunk(valid.chunks[:2] + ((3,),) + valid.chunks[2:])
     else:
-        aligned = aligned_cube(archive, chunk=chunk or valid.chunksize[-1])
+        aligned = aligned_cube(archive, chunk=chunk or valid.chunksize[-1],
+                               kernel=group["valid"].attrs.get("interpolation", DEFAULT_KERNEL), dtype=dtype)
     if aligned.chunks[-2:] != valid.chunks[-2:]:
         valid = valid.rechunk(aligned.chunks[:2] + aligned.chunks[3:])
     return Observations(

@@ -87,14 +87,15 @@ class NoiseModel(NamedTuple):
 NOISE_WINDOWS_PER_SIDE = 4
 NOISE_WINDOW_PX = 128
 """The noise model is measured on ``NOISE_WINDOWS_PER_SIDE``^2 windows of this side, evenly spread
-(``sample_windows``): 262 144 pixels, each giving one residual variance per band."""
+(``sample_windows``): 262 144 pixels. At 2048 px (seed 4242) sigma^2 came within 5 % of that of all
+4.2 Mpx, d0 at 3.9-5.3 instead of 2.7-3.0, and every Table 1 figure within 0.5 %."""
 
 
 def sample_windows(rows: int, cols: int, *, per_side=NOISE_WINDOWS_PER_SIDE, size=NOISE_WINDOW_PX) -> list:
     """(ys, xs) slices of windows evenly spread over a painting; one window per axis if it is too short.
 
-    >>> [(ys.start, ys.stop, xs.start, xs.stop) for ys, xs in sample_windows(300, 1000, per_side=2, size=100)]
-    [(0, 300, 200, 300), (0, 300, 700, 800)]
+    >>> [(ys.start, ys.stop, xs.start, xs.stop) for ys, xs in sample_windows(150, 1000, per_side=2, size=100)]
+    [(0, 150, 200, 300), (0, 150, 700, 800)]
     """
     def spans(length):
         if per_side * size >= length:

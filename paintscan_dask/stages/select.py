@@ -14,6 +14,7 @@ from paintscan_dask.io import archive as archive_io
 from paintscan_dask.io.blockstore import store_blocks
 from paintscan_dask.kernels.selection import (DEFAULT_METHOD, METHODS, check_method, estimate_noise, halo_px,
                                               select_observations)
+from paintscan_dask.kernels.resampling import DEFAULT_KERNEL
 from paintscan_dask.parameters import Choice, Integer, Number
 from paintscan_dask.stages.observations import is_stored, stored_with_halo
 from paintscan_dask.stages.warp import aligned_cube, saturated_cube
@@ -46,7 +47,9 @@ def run(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, thresh
                                 light, depth, method=method, **params)
     else:
         valid = valid_cube(aligned, light, saturated, method=method, **params)
-    template = xr.Dataset({"valid": (DIMS, valid, valid_attrs(method, params))})
+    interpolation = zarr.open_array(str(archive), path="aligned", mode="r").attrs["interpolation"] if from_store \
+        else DEFAULT_KERNEL
+    template = xr.Dataset({"valid": (DIMS, valid, valid_attrs(method, params, interpolation))})
     archive_io.declare(archive, template, {"valid": stored_chunks(valid.chunks)})
     store_blocks(valid, archive, "valid", progress=progress)
 
@@ -54,11 +57,13 @@ def run(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, thresh
 DIMS = ("direction", "lamp", "y", "x")
 
 
-def valid_attrs(method: str, params: dict) -> dict:
-    """Attributes of ``valid``: the method and every parameter it ran with, defaults included."""
+def valid_attrs(method: str, params: dict, interpolation: str) -> dict:
+    """Attributes of ``valid``: the method and every parameter it ran with, defaults included, and the
+    interpolation kernel of the observations it selected (``observations`` recomputes them with it)."""
     effective = {name: p.default for name, p in inspect.signature(METHODS[method]).parameters.items()
                  if p.kind is p.KEYWORD_ONLY} | params
-    return {"units": "1", "long_name": "observation kept by data selection", "method": method,
+    return {"units": "1", "long_name": "observation kept by data selection", "interpolation": interpolation,
+            "method": method,
             **{k: v if isinstance(v, str) else float(v) for k, v in effective.items() if v is not None}}
 
 
