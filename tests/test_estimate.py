@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
+from paintscan_dask.io import archive as archive_io
 from paintscan_dask.io.blockstore import PROGRESS_GROUP
 from paintscan_dask.pipeline import load_workflow, run
 from paintscan_dask.simulate import simulate_scanset
@@ -101,5 +102,20 @@ def test_an_interrupted_pass_goes_on_from_its_finished_blocks(painting, one_pass
         block = (slice(None),) * y + (slice(CHUNK, 2 * CHUNK), slice(2 * CHUNK, None))
         np.testing.assert_array_equal(again[name].values[block], stepwise[name].values[block], err_msg=name)
         first = (slice(None),) * y + (slice(0, CHUNK), slice(0, CHUNK))
-        wiped = again[name].values[first]
+        wiped = np.asarray(group[name][...])[first]
         np.testing.assert_array_equal(wiped, np.full_like(wiped, group[name].fill_value), err_msg=name)
+
+
+def test_reflectance_is_stored_to_within_half_a_code_and_plain_xarray_decodes_it(one_pass):
+    import zarr
+
+    rng = np.random.default_rng(5)
+    values = np.concatenate([rng.uniform(-0.5, 1.4999, 10000), [-0.7, 2.0, np.nan]])
+    back = archive_io.unpack_reflectance(archive_io.pack_reflectance(values))
+    step = archive_io.REFLECTANCE_PACKING["scale_factor"]
+    assert np.max(np.abs(back[:-3] - values[:-3])) <= step / 2
+    assert back[-3] == -0.5 and back[-2] == np.float32(65534 * step - 0.5) and np.isnan(back[-1])  # clipped, NaN kept
+    codes = zarr.open_array(str(one_pass), path="reflectance", mode="r")[...]
+    decoded = xr.open_zarr(one_pass).reflectance
+    assert codes.dtype == np.uint16 and decoded.attrs["units"] == "1"
+    np.testing.assert_array_equal(decoded.values, archive_io.unpack_reflectance(codes))

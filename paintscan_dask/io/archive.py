@@ -26,6 +26,11 @@ from paintscan_dask.errors import ArchiveError
 from paintscan_dask.runlog import LOG_FILE
 
 ARCHIVE_FORMAT = "paintscan-archive/1"
+REFLECTANCE_PACKING = {"dtype": "uint16", "scale_factor": 2.0 ** -15, "add_offset": -0.5, "_FillValue": 65535}
+"""How ``reflectance`` is stored: CF-packed uint16, ``value = code * scale_factor + add_offset``, which
+``xarray.open_zarr`` decodes by itself. Codes 0..65534 cover [-0.5, 1.49994] (estimates outside are
+clipped), 65535 is NaN; the rounding is at most 2^-16 = 1.5e-5, against a reflectance RMSE of ~0.025. At
+2048 px (seed 4242) it takes 97 bytes per pixel, against 170 as float32."""
 STATUS_COMPLETE = "complete"
 STATUS_INCOMPLETE = "incomplete"
 LOCK_FILE = "paintscan.lock"
@@ -43,7 +48,23 @@ def _quiet():
         yield
 
 
-def declare(archive, template: xr.Dataset, chunks: dict[str, tuple]) -> None:
+def pack_reflectance(values) -> np.ndarray:
+    """Reflectance values -> their stored uint16 codes (``REFLECTANCE_PACKING``)."""
+    p = REFLECTANCE_PACKING
+    values = np.asarray(values, dtype=np.float64)
+    codes = np.clip(np.round((values - p["add_offset"]) / p["scale_factor"]), 0, p["_FillValue"] - 1)
+    return np.where(np.isnan(values), p["_FillValue"], codes).astype(np.uint16)
+
+
+def unpack_reflectance(codes) -> np.ndarray:
+    """Stored uint16 codes -> reflectance float32, NaN for the fill code; exactly what xarray decodes."""
+    p = REFLECTANCE_PACKING
+    codes = np.asarray(codes)
+    values = codes.astype(np.float32) * np.float32(p["scale_factor"]) + np.float32(p["add_offset"])
+    return np.where(codes == p["_FillValue"], np.float32(np.nan), values)
+
+
+def declare(archive, template: xr.Dataset, chunks: dict[str, tuple], packing: dict | None = None) -> None:
     """Add the variables of ``template`` to the archive without computing them.
 
     ``template`` holds dask-backed data variables (never computed) and numpy
@@ -52,7 +73,8 @@ def declare(archive, template: xr.Dataset, chunks: dict[str, tuple]) -> None:
     progress (a resumed run); others are declared afresh. The coordinates are
     written every time: a run killed while declaring may have left one
     declared but never filled (it would read as fill values), and they are
-    small.
+    small. ``packing`` maps a variable to its CF packing (e.g. ``REFLECTANCE_PACKING``): the stage then
+    writes the codes.
     """
     archive = Path(archive)
     exists = (archive / "zarr.json").is_file()
@@ -67,7 +89,12 @@ def declare(archive, template: xr.Dataset, chunks: dict[str, tuple]) -> None:
         for name in template.data_vars:
             reset_progress(archive, name)
     coords = {name: {"compressors": compressors()} for name in template.coords}
-    encoding = {name: {"chunks": chunks[name], "compressors": compressors()} for name in template.data_vars}
+    packing = packing or {}
+    encoding = {name: {"chunks": chunks[name], "compressors": compressors(), **packing.get(name, {})}
+                for name in template.data_vars}
+    for name in packing:
+        if name in encoding:
+            encoding[name]["fill_value"] = packing[name]["_FillValue"]
     encoding.update(_new_only(archive, coords) if exists else coords)
     if exists:
         template = template.assign_attrs(read_attrs(archive))  # to_zarr(mode="a") replaces root attrs

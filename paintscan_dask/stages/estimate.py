@@ -134,8 +134,9 @@ def run(scanset, archive, *, progress=None, chunk: int = warp_stage.DEFAULT_CHUN
                                       incidence_deg=painting.incidence_deg, method=estimator, prior=painting.prior,
                                       noise=noise, noise_dof=noise_dof, min_shading=min_shading,
                                       metric_noise=metric_noise)
-        out = {"valid": valid, "normal": stacked[:3], "albedo": stacked[3], "reflectance": estimate,
-               "rgb": srgb_preview_kernel(estimate)}
+        codes = archive_io.pack_reflectance(estimate)
+        out = {"valid": valid, "normal": stacked[:3], "albedo": stacked[3], "reflectance": codes,
+               "rgb": srgb_preview_kernel(archive_io.unpack_reflectance(codes))}  # the preview of what is stored
         if store_aligned:
             out |= {"aligned": aligned.astype(aligned_dtype), "saturated": saturated}
         return out
@@ -168,5 +169,6 @@ def _declare(archive, painting, spatial, store_aligned, aligned_dtype, *, kernel
                                   warp_stage.aligned_attrs(kernel)),
                       "saturated": (warp_stage.SATURATED_DIMS, lazy((D, L), bool), warp_stage.SATURATED_ATTRS)}
     template = xr.Dataset(variables, coords=normals_stage.COORDS)
-    archive_io.declare(archive, template, {name: v[1].chunksize for name, v in variables.items()})
+    archive_io.declare(archive, template, {name: v[1].chunksize for name, v in variables.items()},
+                       packing={"reflectance": archive_io.REFLECTANCE_PACKING})
     reflectance_stage.declare_rgb(archive, spatial)

@@ -258,10 +258,13 @@ def run(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, noise=
                            method=method, prior=prior, noise=noise, noise_dof=noise_dof, min_shading=min_shading)
     template = xr.Dataset({"reflectance": (("wavelength", "y", "x"), estimate,
                                            reflectance_attrs(method, prior, noise, noise_dof))})
-    archive_io.declare(archive, template, {"reflectance": stored_chunks(estimate.chunks)})
-    store_blocks(estimate, archive, "reflectance", progress=progress)
+    archive_io.declare(archive, template, {"reflectance": stored_chunks(estimate.chunks)},
+                       packing={"reflectance": archive_io.REFLECTANCE_PACKING})
+    codes = da.map_blocks(archive_io.pack_reflectance, estimate, dtype=np.uint16)
+    store_blocks(codes, archive, "reflectance", progress=progress)
 
-    preview = rgb_preview(stored(zarr.open_group(str(archive), mode="r", use_consolidated=False), "reflectance"))
+    stored_codes = stored(zarr.open_group(str(archive), mode="r", use_consolidated=False), "reflectance")
+    preview = rgb_preview(da.map_blocks(archive_io.unpack_reflectance, stored_codes, dtype=np.float32))
     declare_rgb(archive, preview.chunks[:2])
     store_blocks(preview, archive, "rgb", progress=progress)
 
