@@ -100,8 +100,17 @@ def principal_projection(features, weight):
     return vt[0], low, high
 
 
-def sift_affine(ref_image, scan_image, ref_mask=None, scan_mask=None, *, ratio=0.75, ransac_px=2.0):
+def sift_features(image, mask=None):
+    """SIFT keypoints and descriptors of an 8-bit image (``cv2.SIFT``), where ``mask`` is non-zero."""
+    return cv2.SIFT_create().detectAndCompute(image, mask)
+
+
+def sift_affine(ref_image, scan_image, ref_mask=None, scan_mask=None, *, ratio=0.75, ransac_px=2.0,
+                ref_features=None):
     """Coarse affine ref -> scan of two 8-bit images by SIFT, Lowe's ratio test and RANSAC.
+
+    ``ref_features``, the ``sift_features`` of the reference image, spares detecting them again
+    when several scans are matched to one reference.
 
     Returns
     -------
@@ -109,9 +118,8 @@ def sift_affine(ref_image, scan_image, ref_mask=None, scan_mask=None, *, ratio=0
         Rotation, uniform scale and translation (``cv2.estimateAffinePartial2D``), px of the images.
     inliers : int
     """
-    sift = cv2.SIFT_create()
-    k1, d1 = sift.detectAndCompute(ref_image, ref_mask)
-    k2, d2 = sift.detectAndCompute(scan_image, scan_mask)
+    k1, d1 = sift_features(ref_image, ref_mask) if ref_features is None else ref_features
+    k2, d2 = sift_features(scan_image, scan_mask)
     if d1 is None or d2 is None or len(k1) < 3 or len(k2) < 3:
         raise RegistrationError("too few SIFT features; is the painting in the scan?")
     pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
@@ -131,9 +139,22 @@ def warp_window(window, matrix, shape, *, flags=cv2.INTER_CUBIC):
     """Resample ``window`` (..., h, w) at ``matrix`` (2, 3: output pixel -> window pixel), shape (rows, cols)."""
     lead = window.shape[:-2]
     flat = np.asarray(window, dtype=np.float32).reshape(-1, *window.shape[-2:])
-    out = [cv2.warpAffine(plane, matrix, (shape[1], shape[0]), flags=flags | cv2.WARP_INVERSE_MAP,
-                          borderMode=cv2.BORDER_REPLICATE) for plane in flat]
-    return np.stack(out).reshape(*lead, *shape)
+    out = warp_channels(np.moveaxis(flat, 0, -1), matrix, shape, flags=flags)
+    return np.moveaxis(out.reshape(*shape, -1), -1, 0).reshape(*lead, *shape)
+
+
+def warp_channels(window, matrix, shape, *, flags=cv2.INTER_CUBIC):
+    """``warp_window`` of a channels-last window (h, w, C) float32: (rows, cols, C), edge values outside.
+
+    cv2 resamples up to 4 channels in one call, sharing the source positions.
+    """
+    window = np.asarray(window, dtype=np.float32)
+    out = np.empty((*shape, window.shape[-1]), np.float32)
+    for k in range(0, window.shape[-1], 4):
+        part = cv2.warpAffine(np.ascontiguousarray(window[..., k:k + 4]), matrix, (shape[1], shape[0]),
+                              flags=flags | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+        out[..., k:k + 4] = part.reshape(*shape, -1)
+    return out
 
 
 def structure_tensor(weight, gx, gy):
@@ -148,12 +169,16 @@ def texture_strength(features, weight):
     return float(np.linalg.eigvalsh(structure_tensor(weight, gx, gy))[0])
 
 
-def lk_translation(ref, ref_weight, scan, scan_weight, matrix, *, iterations=30, tol_px=5e-3, robust_after=3):
+def lk_translation(ref, ref_weight, scan, scan_weight, matrix, *, iterations=30, tol_px=5e-3, robust_after=3,
+                   sigma=None):
     """Robust multi-channel Lucas-Kanade: the shift ``v`` (px, reference frame) of one tile.
 
     The tile's reference pixel p is found in the scan window at ``matrix @ (p + v, 1)``.
-    After ``robust_after`` least-squares steps, Tukey weights (4.685 robust sigmas per
-    channel) drop outliers such as highlights.
+    Each step solves ``H dv = b`` with ``H = sum w g g^T``, ``b = sum w g e`` over pixels and
+    channels, ``e`` the reference less the warped scan and ``g`` the mean of both gradients
+    (efficient second-order minimisation). After ``robust_after`` least-squares steps, Tukey
+    weights ``w = (1 - (e / 4.685 sigma)^2)^2`` (zero beyond) drop outliers such as highlights;
+    ``sigma`` is 1.4826 times the median ``|e|`` per channel, taken once after those steps.
 
     Parameters
     ----------
@@ -163,39 +188,55 @@ def lk_translation(ref, ref_weight, scan, scan_weight, matrix, *, iterations=30,
         ``prepare_features`` of the scan window.
     matrix : (2, 3)
         Current map tile pixel (x, y) -> window pixel.
+    sigma : (C,) array_like, optional
+        Robust scale per channel (feature units) to use instead of measuring it, as ``quality``
+        gives it; with ``robust_after=0`` a refinement starts robust at once.
 
     Returns
     -------
     shift : (2,) float64, px (x, y); NaN if the tile could not be aligned
     quality : dict
-        ``min_eig`` (structure of the tile), ``rms`` (robust residual), ``converged``.
+        ``min_eig`` (structure of the tile), ``rms`` (robust residual), ``converged``, ``sigma`` (C,).
     """
-    failed = np.full(2, np.nan), {"min_eig": 0.0, "rms": np.nan, "converged": False}
+    failed = np.full(2, np.nan), {"min_eig": 0.0, "rms": np.nan, "converged": False, "sigma": None}
     shape = ref.shape[1:]
     lin = matrix[:, :2]
     v = np.zeros(2)
-    gy_ref, gx_ref = np.gradient(ref, axis=(1, 2))
-    converged, h_mat, rms, sigma = False, np.zeros((2, 2)), np.nan, None
-    ref_weight = ref_weight * coverage(matrix, slice(0, shape[0]), slice(0, shape[1]), scan.shape[-2:], margin=3.0)
+    ref = np.ascontiguousarray(np.moveaxis(np.asarray(ref, np.float32), 0, -1))
+    scan = np.ascontiguousarray(np.moveaxis(np.asarray(scan, np.float32), 0, -1))
+    scan_weight = np.asarray(scan_weight, np.float32)
+    gy_ref, gx_ref = np.gradient(ref, axis=(0, 1))
+    converged, h_mat, rms = False, np.zeros((2, 2)), np.nan
+    sigma = None if sigma is None else np.asarray(sigma, np.float32)
+    ref_weight = ref_weight * coverage(matrix, slice(0, shape[0]), slice(0, shape[1]), scan.shape[:2], margin=3.0)
     for it in range(iterations):
         m = matrix.copy()
         m[:, 2] += lin @ v
-        features = warp_window(scan, m, shape)
-        weight = ref_weight * (warp_window(scan_weight, m, shape, flags=cv2.INTER_LINEAR) > 0.999)
+        features = warp_channels(scan, m, shape)
+        weight = ref_weight * (cv2.warpAffine(scan_weight, m, (shape[1], shape[0]),
+                                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                              borderMode=cv2.BORDER_REPLICATE) > 0.999)
         error = ref - features
-        gy, gx = np.gradient(features, axis=(1, 2))
-        gx, gy = 0.5 * (gx + gx_ref), 0.5 * (gy + gy_ref)
+        gy, gx = np.gradient(features, axis=(0, 1))
+        gx += gx_ref
+        gx *= 0.5
+        gy += gy_ref
+        gy *= 0.5
         used = weight > 0
         if used.mean() < 0.1:
             return failed
-        w = np.broadcast_to(weight, error.shape)
         if it >= robust_after:
             if sigma is None:  # the scale is fixed once, after the least-squares steps
-                sigma = 1.4826 * np.median(np.abs(error[:, used]), axis=1) + 1e-6
-            u = error / (4.685 * sigma[:, None, None])
-            w = weight * np.where(np.abs(u) < 1, (1 - u**2) ** 2, 0.0)
-        h_mat = structure_tensor(w, gx, gy)
-        b = np.array([np.sum(w * gx * error), np.sum(w * gy * error)])
+                sigma = (1.4826 * np.median(np.abs(error[used]), axis=0) + 1e-6).astype(np.float32)
+            u = error / (4.685 * sigma)
+            t = np.maximum(1 - u * u, 0)
+            w = weight[..., None] * (t * t)
+        else:
+            w = np.broadcast_to(weight[..., None], error.shape)
+        wgx, wgy = (w * gx).ravel(), (w * gy).ravel()
+        gxr, gyr, er = gx.ravel(), gy.ravel(), error.ravel()
+        h_mat = np.array([[wgx @ gxr, wgx @ gyr], [wgx @ gyr, wgy @ gyr]], dtype=np.float64)
+        b = np.array([wgx @ er, wgy @ er], dtype=np.float64)
         try:
             step = np.linalg.solve(h_mat, b)
         except np.linalg.LinAlgError:
@@ -205,7 +246,7 @@ def lk_translation(ref, ref_weight, scan, scan_weight, matrix, *, iterations=30,
         if it >= robust_after and np.max(np.abs(step)) < tol_px:
             converged = True
             break
-    return v, {"min_eig": float(np.linalg.eigvalsh(h_mat)[0]), "rms": rms, "converged": converged}
+    return v, {"min_eig": float(np.linalg.eigvalsh(h_mat)[0]), "rms": rms, "converged": converged, "sigma": sigma}
 
 
 def prepare_features(bands, saturated, *, dark=0.02, smooth_px=1.0):

@@ -19,7 +19,7 @@ from paintscan_dask.errors import RegistrationError
 from paintscan_dask.io import archive as archive_io
 from paintscan_dask.kernels.registration import (MODELS, chromaticity, downsampled_to_full, fill_masked, fit_affine,
                                                  lk_translation, prepare_features, principal_projection,
-                                                 sift_affine, sift_image, texture_strength, tile_grid)
+                                                 sift_affine, sift_features, sift_image, texture_strength, tile_grid)
 from paintscan_dask.kernels.resampling import affine_footprint
 from paintscan_dask.model.conventions import FULL_SCALE, affine_rotation_deg, compose_affines
 from paintscan_dask.model.instrument import light_vectors
@@ -59,22 +59,62 @@ class ScanSource:
         """(L, 3, h, w) gain-normalised counts and (h, w) saturation of scan rows r0:r1, cols c0:c1."""
         r0, c0 = max(r0, 0), max(c0, 0)
         r1, c1 = min(r1, self.rows), min(c1, self.cols)
-        counts = np.asarray(self.raw[direction, :, :, r0:r1, c0:c1])
+        return (*self._bands(direction, np.asarray(self.raw[direction, :, :, r0:r1, c0:c1])), (r0, c0))
+
+    def windows(self, direction, boxes):
+        """``window`` of each box (r0, r1, c0, c1), yielded as (index, bands, saturated, origin) in row order.
+
+        Each chunk of ``raw`` is decoded at most once and dropped once the boxes left (sorted by r0)
+        start below it: a box reads only the chunks it overlaps, and no chunk is read twice.
+        """
+        ch, cw = self.raw.chunks[-2:]
+        clipped = [(max(r0, 0), min(r1, self.rows), max(c0, 0), min(c1, self.cols)) for r0, r1, c0, c1 in boxes]
+        chunks = {}
+        for index in sorted(range(len(boxes)), key=lambda i: clipped[i][0]):
+            r0, r1, c0, c1 = clipped[index]
+            for key in [k for k in chunks if k[0] < r0 // ch]:
+                del chunks[key]
+            counts = np.empty((self.n_lamp, 3, r1 - r0, c1 - c0), self.raw.dtype)
+            for kr in range(r0 // ch, (r1 - 1) // ch + 1):
+                for kc in range(c0 // cw, (c1 - 1) // cw + 1):
+                    if (kr, kc) not in chunks:
+                        chunks[kr, kc] = np.asarray(self.raw[direction, :, :, kr * ch:(kr + 1) * ch,
+                                                             kc * cw:(kc + 1) * cw])
+                    rs, cs = slice(max(r0, kr * ch), min(r1, (kr + 1) * ch)), slice(max(c0, kc * cw),
+                                                                                 min(c1, (kc + 1) * cw))
+                    counts[..., rs.start - r0:rs.stop - r0, cs.start - c0:cs.stop - c0] = \
+                        chunks[kr, kc][..., rs.start - kr * ch:rs.stop - kr * ch, cs.start - kc * cw:cs.stop - kc * cw]
+            yield (index, *self._bands(direction, counts), (r0, c0))
+
+    def _bands(self, direction, counts):
         saturated = np.any(counts >= FULL_SCALE, axis=(0, 1))
         bands = counts.astype(np.float32) / self.white_gain[direction][:, :, None, None].astype(np.float32)
-        return bands, saturated, (r0, c0)
+        return bands, saturated
 
     def downsampled(self, direction, factor):
-        """(L, 3, rows // f, cols // f) block means (gain-normalised) and their saturation, chunk by chunk."""
-        cube = da.from_zarr(self.raw)[direction]
+        """(L, 3, rows // f, cols // f) block means (gain-normalised) and their saturation.
+
+        Read in blocks of whole chunks (sides a multiple of ``factor`` too), each chunk decoded once.
+        """
         rows, cols = (self.rows // factor) * factor, (self.cols // factor) * factor
-        cube = cube[..., :rows, :cols]
-        if factor > 1:
-            means = da.coarsen(np.mean, cube.astype(np.float32), {2: factor, 3: factor})
-            sat = da.coarsen(np.max, (cube >= FULL_SCALE).any(axis=(0, 1)), {0: factor, 1: factor})
-        else:
-            means, sat = cube.astype(np.float32), (cube >= FULL_SCALE).any(axis=(0, 1))
-        means, sat = dask.compute(means, sat)
+        step_r, step_c = (int(np.lcm(n, factor)) for n in self.raw.chunks[-2:])
+        means = np.empty((self.n_lamp, 3, rows // factor, cols // factor), np.float32)
+        sat = np.empty((rows // factor, cols // factor), bool)
+        for r0 in range(0, rows, step_r):
+            r1 = min(r0 + step_r, rows)
+            for c0 in range(0, cols, step_c):
+                c1 = min(c0 + step_c, cols)
+                counts = np.asarray(self.raw[direction, :, :, r0:r1, c0:c1])
+                peak = counts.max(axis=(0, 1))
+                out = (slice(r0 // factor, r1 // factor), slice(c0 // factor, c1 // factor))
+                total = np.zeros(means[(..., *out)].shape, np.float32)  # integer sums: exact below 2**24
+                block_peak = np.zeros(total.shape[-2:], peak.dtype)
+                for dr in range(factor):
+                    for dc in range(factor):
+                        total += counts[..., dr::factor, dc::factor]
+                        np.maximum(block_peak, peak[dr::factor, dc::factor], out=block_peak)
+                means[(..., *out)] = total / (factor * factor)
+                sat[out] = block_peak >= FULL_SCALE
         return means / self.white_gain[direction][:, :, None, None].astype(np.float32), sat
 
 
@@ -140,11 +180,15 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None
     ref_feat, ref_w = fill_masked(*chromaticity(ref_down, ref_sat, dark=dark, erode_px=0))
     projection = principal_projection(ref_feat, ref_w)
     ref_img = sift_image(ref_feat, ref_w, projection)
+    ref_mask = (ref_w > 0).astype(np.uint8)
+    ref_sift = sift_features(ref_img, ref_mask)
 
     # reference tiles with enough structure
     tiles = []
-    for r, c in tile_grid(src.rows, src.cols, tile_px, max_tiles_per_side):
-        bands, sat, _ = src.window(reference_index, r - 4, r + tile_px + 4, c - 4, c + tile_px + 4)
+    grid = tile_grid(src.rows, src.cols, tile_px, max_tiles_per_side)
+    boxes = [(r - 4, r + tile_px + 4, c - 4, c + tile_px + 4) for r, c in grid]
+    for index, bands, sat, _ in src.windows(reference_index, boxes):
+        r, c = grid[index]
         feat, w = prepare_features(bands, sat, dark=dark)
         feat, w = feat[:, 4:-4, 4:-4], w[4:-4, 4:-4]
         if w.mean() < min_coverage:
@@ -162,30 +206,39 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None
         down, sat = src.downsampled(j, factor)
         feat, w = fill_masked(*chromaticity(down, sat, dark=dark, erode_px=0))
         try:
-            coarse_down, _ = sift_affine(ref_img, sift_image(feat, w, projection), (ref_w > 0).astype(np.uint8),
-                                         (w > 0).astype(np.uint8), ratio=ratio, ransac_px=2.0)
+            coarse_down, _ = sift_affine(ref_img, sift_image(feat, w, projection), ref_mask,
+                                         (w > 0).astype(np.uint8), ratio=ratio, ransac_px=2.0, ref_features=ref_sift)
         except RegistrationError as exc:
             raise RegistrationError(f"the scans of direction {src.directions[j]:g} do not match the reference "
                                     f"scan's ({exc}): check that they show the same painting, or loosen the "
                                     f"ratio test (--set register.ratio=0.8)") from None
         coarse = compose_affines(to_full, compose_affines(coarse_down, to_down))
         margin = int(np.ceil(6 + 2 * factor))
-        windows = {}
+        windows, sigmas = {}, {}
         affine = coarse
         for _ in range(passes):
-            centres, found = [], []
-            for r, c, feat_t, w_t, _ in tiles:
+            on_scan, boxes = [], []
+            for i, (r, c, *_) in enumerate(tiles):
                 lo, hi = affine_footprint(affine, c, r, c + tile_px, r + tile_px, margin)
-                key = (r, c)
                 if np.any(lo < 0) or hi[0] > src.cols or hi[1] > src.rows:
                     continue  # the tile does not lie wholly on this scan
-                if key not in windows:
-                    bands, wsat, origin = src.window(j, lo[1], hi[1], lo[0], hi[0])
-                    windows[key] = (*prepare_features(bands, wsat, dark=dark), origin)
-                scan_f, scan_w, (wr, wc) = windows[key]
+                on_scan.append(i)
+                if i not in windows:
+                    boxes.append((i, (lo[1], hi[1], lo[0], hi[0])))
+            for k, bands, wsat, origin in src.windows(j, [box for _, box in boxes]):
+                windows[boxes[k][0]] = (*prepare_features(bands, wsat, dark=dark), origin)
+            centres, found = [], []
+            for i in on_scan:
+                r, c, feat_t, w_t, _ = tiles[i]
+                scan_f, scan_w, (wr, wc) = windows[i]
                 local = compose_affines(affine, np.array([[1.0, 0, c], [0, 1.0, r]]))
                 local[:, 2] -= (wc, wr)
-                v, q = lk_translation(feat_t, w_t, scan_f, scan_w, local)
+                if i in sigmas:  # a later pass starts near the answer: robust at once, at the scale found before
+                    v, q = lk_translation(feat_t, w_t, scan_f, scan_w, local, robust_after=0, sigma=sigmas[i])
+                else:
+                    v, q = lk_translation(feat_t, w_t, scan_f, scan_w, local)
+                if q["converged"]:
+                    sigmas[i] = q["sigma"]
                 centre = np.array([c + (tile_px - 1) / 2, r + (tile_px - 1) / 2])
                 centres.append(centre)
                 found.append(affine[:, :2] @ (centre + v) + affine[:, 2] if q["converged"] else [np.nan] * 2)
