@@ -33,6 +33,8 @@ from paintscan_dask.kernels.resampling import coverage
 from paintscan_dask.parameters import check_choice
 
 MODELS = ("rigid", "similarity", "affine")
+LK_LINEAR_STEPS = 10
+"""Robust Lucas-Kanade steps per resampling of the scan window (``lk_translation``)."""
 
 
 def chromaticity(bands, saturated=None, *, dark=0.02, erode_px=0):
@@ -170,7 +172,7 @@ def texture_strength(features, weight):
 
 
 def lk_translation(ref, ref_weight, scan, scan_weight, matrix, *, iterations=30, tol_px=5e-3, robust_after=3,
-                   sigma=None):
+                   linear_steps=LK_LINEAR_STEPS):
     """Robust multi-channel Lucas-Kanade: the shift ``v`` (px, reference frame) of one tile.
 
     The tile's reference pixel p is found in the scan window at ``matrix @ (p + v, 1)``.
@@ -188,65 +190,111 @@ def lk_translation(ref, ref_weight, scan, scan_weight, matrix, *, iterations=30,
         ``prepare_features`` of the scan window.
     matrix : (2, 3)
         Current map tile pixel (x, y) -> window pixel.
-    sigma : (C,) array_like, optional
-        Robust scale per channel (feature units) to use instead of measuring it, as ``quality``
-        gives it; with ``robust_after=0`` a refinement starts robust at once.
+    linear_steps : int
+        Robust steps per warp: after the first, the error is predicted as ``e - J dv`` (``J`` the
+        warped scan's gradient) and reweighted, without resampling; a warp whose steps move the
+        tile less than ``tol_px`` ends the iterations. 1: one step per warp.
 
     Returns
     -------
     shift : (2,) float64, px (x, y); NaN if the tile could not be aligned
     quality : dict
-        ``min_eig`` (structure of the tile), ``rms`` (robust residual), ``converged``, ``sigma`` (C,).
+        ``min_eig`` (structure of the tile), ``rms`` (robust residual), ``converged``.
     """
-    failed = np.full(2, np.nan), {"min_eig": 0.0, "rms": np.nan, "converged": False, "sigma": None}
+    failed = np.full(2, np.nan), {"min_eig": 0.0, "rms": np.nan, "converged": False}
     shape = ref.shape[1:]
     lin = matrix[:, :2]
     v = np.zeros(2)
     ref = np.ascontiguousarray(np.moveaxis(np.asarray(ref, np.float32), 0, -1))
     scan = np.ascontiguousarray(np.moveaxis(np.asarray(scan, np.float32), 0, -1))
     scan_weight = np.asarray(scan_weight, np.float32)
+    whole = bool(np.all(scan_weight == 1))  # the warped weight is then 1 everywhere (edges replicated)
     gy_ref, gx_ref = np.gradient(ref, axis=(0, 1))
     converged, h_mat, rms = False, np.zeros((2, 2)), np.nan
-    sigma = None if sigma is None else np.asarray(sigma, np.float32)
+    sigma = inv_scale = None
     ref_weight = ref_weight * coverage(matrix, slice(0, shape[0]), slice(0, shape[1]), scan.shape[:2], margin=3.0)
     for it in range(iterations):
         m = matrix.copy()
         m[:, 2] += lin @ v
         features = warp_channels(scan, m, shape)
-        weight = ref_weight * (cv2.warpAffine(scan_weight, m, (shape[1], shape[0]),
-                                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                              borderMode=cv2.BORDER_REPLICATE) > 0.999)
+        weight = ref_weight if whole else ref_weight * (cv2.warpAffine(
+            scan_weight, m, (shape[1], shape[0]), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE) > 0.999)
         error = ref - features
-        gy, gx = np.gradient(features, axis=(0, 1))
-        gx += gx_ref
-        gx *= 0.5
-        gy += gy_ref
-        gy *= 0.5
+        gy_scan, gx_scan = np.gradient(features, axis=(0, 1))
+        gx, gy = 0.5 * (gx_scan + gx_ref), 0.5 * (gy_scan + gy_ref)
         used = weight > 0
         if used.mean() < 0.1:
             return failed
-        if it >= robust_after:
-            if sigma is None:  # the scale is fixed once, after the least-squares steps
-                sigma = (1.4826 * np.median(np.abs(error[used]), axis=0) + 1e-6).astype(np.float32)
-            u = error / (4.685 * sigma)
-            t = np.maximum(1 - u * u, 0)
-            w = weight[..., None] * (t * t)
-        else:
-            w = np.broadcast_to(weight[..., None], error.shape)
-        wgx, wgy = (w * gx).ravel(), (w * gy).ravel()
-        gxr, gyr, er = gx.ravel(), gy.ravel(), error.ravel()
-        h_mat = np.array([[wgx @ gxr, wgx @ gyr], [wgx @ gyr, wgy @ gyr]], dtype=np.float64)
-        b = np.array([wgx @ er, wgy @ er], dtype=np.float64)
-        try:
-            step = np.linalg.solve(h_mat, b)
-        except np.linalg.LinAlgError:
-            return failed
-        v += np.clip(step, -1.0, 1.0)
-        rms = float(np.sqrt(np.sum(w * error**2) / max(np.sum(w), 1e-9)))
-        if it >= robust_after and np.max(np.abs(step)) < tol_px:
+        robust = it >= robust_after
+        if robust and sigma is None:  # the scale is fixed once, after the least-squares steps
+            sigma = (1.4826 * np.median(np.abs(error[used]), axis=0) + 1e-6).astype(np.float32)
+        if robust and inv_scale is None:
+            inv_scale = np.broadcast_to(1 / (4.685 * sigma), error.shape).copy()
+        weight = np.repeat(weight[..., None], error.shape[-1], axis=-1)
+        dv = np.zeros(2)
+        for inner in range(linear_steps if robust else 1):
+            sums = normal_equations(error, gx, gy, weight, inv_scale if robust else None, gx_scan=gx_scan,
+                                    gy_scan=gy_scan, dv=dv)
+            h_mat = np.array([[sums[0], sums[1]], [sums[1], sums[2]]])
+            try:
+                step = np.linalg.solve(h_mat, sums[3:5])
+            except np.linalg.LinAlgError:
+                return failed
+            if inner == 0:
+                rms = float(np.sqrt(sums[5] / max(sums[6], 1e-9)))
+            dv += np.clip(step, -1.0, 1.0)
+            if np.max(np.abs(step)) < tol_px:
+                break
+        v += dv
+        if robust and np.max(np.abs(dv)) < tol_px:
             converged = True
             break
-    return v, {"min_eig": float(np.linalg.eigvalsh(h_mat)[0]), "rms": rms, "converged": converged, "sigma": sigma}
+    return v, {"min_eig": float(np.linalg.eigvalsh(h_mat)[0]), "rms": rms, "converged": converged}
+
+
+def normal_equations(error, gx, gy, weight, inv_scale=None, *, gx_scan=None, gy_scan=None, dv=(0.0, 0.0)):
+    """Weighted Lucas-Kanade normal equations of one step, summed over pixels and channels.
+
+    The error after a further shift ``dv`` is predicted linearly, ``e = error - (gx_scan dv_x + gy_scan dv_y)``;
+    the weights are ``weight`` times, if ``inv_scale`` is given, Tukey's ``(1 - u^2)^2`` with
+    ``u = e inv_scale`` (zero for ``|u| >= 1``).
+
+    Parameters
+    ----------
+    error, gx, gy : (h, w, C) float32
+        Reference less warped scan, and the gradients (x, y) used in the step.
+    weight : (h, w, C) float32
+    inv_scale : (C,) or (h, w, C) float32, optional
+        ``1 / (4.685 sigma)`` per channel; None: least squares. Arrays of the full shape are the
+        fastest (NumPy loops slowly over a short last axis).
+    gx_scan, gy_scan : (h, w, C) float32
+        Gradients of the warped scan (for ``dv`` other than 0).
+    dv : (2,)
+        Shift (px, x y) since the warp.
+
+    Returns
+    -------
+    (7,) float64
+        ``sum w gx gx, sum w gx gy, sum w gy gy, sum w gx e, sum w gy e, sum w e^2, sum w``.
+    """
+    e = error
+    if dv[0] != 0 or dv[1] != 0:
+        e = gx_scan * np.float32(-dv[0])
+        e -= gy_scan * np.float32(dv[1])
+        e += error
+    if inv_scale is None:
+        w = weight
+    else:
+        w = e * inv_scale
+        w *= w
+        np.subtract(1, w, out=w)
+        np.maximum(w, 0, out=w)
+        w *= w
+        w *= weight
+    gxr, gyr = gx.ravel(), gy.ravel()
+    wgx, wgy, we = (w * gx).ravel(), (w * gy).ravel(), (w * e).ravel()
+    return np.array([wgx @ gxr, wgx @ gyr, wgy @ gyr, we @ gxr, we @ gyr, we @ e.ravel(), np.sum(w, dtype=np.float64)], np.float64)
 
 
 def prepare_features(bands, saturated, *, dark=0.02, smooth_px=1.0):

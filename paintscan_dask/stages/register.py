@@ -214,7 +214,7 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None
                                     f"ratio test (--set register.ratio=0.8)") from None
         coarse = compose_affines(to_full, compose_affines(coarse_down, to_down))
         margin = int(np.ceil(6 + 2 * factor))
-        windows, sigmas = {}, {}
+        windows = {}
         affine = coarse
         for _ in range(passes):
             on_scan, boxes = [], []
@@ -233,12 +233,7 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None
                 scan_f, scan_w, (wr, wc) = windows[i]
                 local = compose_affines(affine, np.array([[1.0, 0, c], [0, 1.0, r]]))
                 local[:, 2] -= (wc, wr)
-                if i in sigmas:  # a later pass starts near the answer: robust at once, at the scale found before
-                    v, q = lk_translation(feat_t, w_t, scan_f, scan_w, local, robust_after=0, sigma=sigmas[i])
-                else:
-                    v, q = lk_translation(feat_t, w_t, scan_f, scan_w, local)
-                if q["converged"]:
-                    sigmas[i] = q["sigma"]
+                v, q = lk_translation(feat_t, w_t, scan_f, scan_w, local)
                 centre = np.array([c + (tile_px - 1) / 2, r + (tile_px - 1) / 2])
                 centres.append(centre)
                 found.append(affine[:, :2] @ (centre + v) + affine[:, 2] if q["converged"] else [np.nan] * 2)
