@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import xarray as xr
@@ -9,7 +10,8 @@ import zarr
 from scipy import ndimage
 
 from paintscan_dask.evaluation.metrics import reprojection_error
-from paintscan_dask.kernels.registration import chromaticity, fit_affine, lk_translation, prepare_features
+from paintscan_dask.kernels.registration import (chromaticity, fit_affine, lk_translation, normal_equations,
+                                                 prepare_features, warp_window)
 from paintscan_dask.model.conventions import affine_rotation_deg, placement_affine
 from paintscan_dask.stages.register import register_archive
 
@@ -161,3 +163,107 @@ def test_default_tiles_grow_with_the_scan():
     assert default_tile_px(384, 384, 16) == 96  # smaller scans (quicklooks): a quarter of the side
     assert default_tile_px(256, 300, 8) == 64
     assert default_tile_px(100, 100, 16) == 32
+
+
+def test_windows_read_chunk_by_chunk_equal_single_windows(tmp_path):
+    """``ScanSource.windows`` gives what ``window`` gives, for boxes across chunk edges and past the scan."""
+    from paintscan_dask.stages.register import ScanSource
+
+    rng = np.random.default_rng(3)
+    rows, cols = 301, 257  # not multiples of the 128 px chunks
+    raw = rng.integers(0, 65536, (2, 2, 3, rows, cols)).astype(np.uint16)
+    group = zarr.open_group(str(tmp_path / "a.zarr"), mode="w", zarr_format=3)
+    group.create_array("raw", shape=raw.shape, chunks=(1, 1, 3, 128, 128), dtype=np.uint16)[...] = raw
+    group.create_array("white_raw", shape=(2, 3, rows, cols), chunks=(1, 3, 128, 128),
+                       dtype=np.uint16)[...] = 40000
+    src = ScanSource(tmp_path / "a.zarr")
+    boxes = [(-5, 40, 100, 140), (120, 260, -3, 300), (250, 330, 200, 257), (0, 301, 0, 257), (127, 129, 127, 129)]
+    got = {i: (bands, sat, origin) for i, bands, sat, origin in src.windows(1, boxes)}
+    assert sorted(got) == list(range(len(boxes)))
+    for i, box in enumerate(boxes):
+        bands, sat, origin = src.window(1, *box)
+        assert got[i][2] == origin
+        np.testing.assert_array_equal(got[i][0], bands)
+        np.testing.assert_array_equal(got[i][1], sat)
+
+
+@pytest.mark.parametrize("factor", [1, 2, 4])
+def test_downsampled_is_the_block_mean(tmp_path, factor):
+    from paintscan_dask.model.conventions import FULL_SCALE
+    from paintscan_dask.stages.register import ScanSource
+
+    rng = np.random.default_rng(4)
+    rows, cols = 203, 150
+    raw = rng.integers(0, 65536, (1, 2, 3, rows, cols)).astype(np.uint16)
+    raw[0, 1, 2, 17, 33] = FULL_SCALE
+    group = zarr.open_group(str(tmp_path / "a.zarr"), mode="w", zarr_format=3)
+    group.create_array("raw", shape=raw.shape, chunks=(1, 1, 3, 64, 64), dtype=np.uint16)[...] = raw
+    group.create_array("white_raw", shape=(2, 3, rows, cols), chunks=(1, 3, 64, 64), dtype=np.uint16)[...] = 40000
+    src = ScanSource(tmp_path / "a.zarr")
+    means, sat = src.downsampled(0, factor)
+    r, c = rows // factor * factor, cols // factor * factor
+    blocks = raw[0, ..., :r, :c].reshape(2, 3, r // factor, factor, c // factor, factor)
+    expected = blocks.astype(np.float64).mean(axis=(3, 5)) / src.white_gain[0][:, :, None, None]
+    np.testing.assert_allclose(means, expected, rtol=1e-6)
+    np.testing.assert_array_equal(sat, (blocks >= FULL_SCALE).any(axis=(0, 1, 3, 5)))
+    assert sat[17 // factor, 33 // factor]
+
+
+def test_warp_channels_equals_one_plane_at_a_time():
+    rng = np.random.default_rng(5)
+    planes = rng.random((7, 41, 53)).astype(np.float32)  # 7 planes: two cv2 calls of 4 and 3 channels
+    matrix = np.array([[0.8, -0.6, 12.3], [0.6, 0.8, -4.7]])
+    out = warp_window(planes, matrix, (29, 31))
+    for plane, got in zip(planes, out):
+        one = cv2.warpAffine(plane, matrix, (31, 29), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+                             borderMode=cv2.BORDER_REPLICATE)
+        np.testing.assert_array_equal(got, one)
+
+
+@pytest.mark.parametrize("robust", [False, True])
+def test_normal_equations_are_the_weighted_sums(robust):
+    rng = np.random.default_rng(6)
+    shape = (19, 23, 3)
+    error, gx, gy, gx_scan, gy_scan = (rng.standard_normal(shape).astype(np.float32) for _ in range(5))
+    weight = (rng.random(shape) > 0.3).astype(np.float32)
+    inv_scale = np.float32([0.7, 0.4, 0.9]) if robust else None
+    dv = (0.13, -0.21)
+    got = normal_equations(error, gx, gy, weight, inv_scale, gx_scan=gx_scan, gy_scan=gy_scan, dv=dv)
+    e = error.astype(np.float64) - gx_scan * dv[0] - gy_scan * dv[1]
+    w = weight.astype(np.float64)
+    if robust:
+        u = e * inv_scale
+        w = w * np.where(np.abs(u) < 1, (1 - u**2) ** 2, 0.0)
+        assert np.sum(w == 0) > np.sum(weight == 0)  # some values are rejected
+    expected = [np.sum(w * gx * gx), np.sum(w * gx * gy), np.sum(w * gy * gy), np.sum(w * gx * e), np.sum(w * gy * e),
+                np.sum(w * e * e), np.sum(w)]
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
+
+
+def test_lk_linear_steps_find_the_one_step_answer(monkeypatch):
+    """Robust steps between warps end where one step per warp ends (the same fixed point); with a strong
+    outlier, where one step per warp keeps oscillating, they converge in a few warps."""
+    from paintscan_dask.kernels import registration
+
+    warps = []
+    warp = registration.warp_channels
+    monkeypatch.setattr(registration, "warp_channels", lambda *a, **k: warps.append(1) or warp(*a, **k))
+    colour = colour_field(200, 8)
+    bands = np.stack([colour, colour[::-1]])
+    ref, ref_w = prepare_features(bands[..., 60:124, 60:124], None)
+    scan, scan_w = prepare_features(bands[..., 40:150, 40:150], None)
+    matrix = np.array([[1.0, 0, 20 + 0.7], [0, 1.0, 20 - 0.45]])
+    spot = scan.copy()
+    spot[:, 30:40, 30:40] += 0.3  # a local outlier (a highlight) that the Tukey weights drop
+    one, q1 = lk_translation(ref, ref_w, spot, scan_w, matrix, linear_steps=1, tol_px=1e-4, iterations=200)
+    many, q10 = lk_translation(ref, ref_w, spot, scan_w, matrix, tol_px=1e-4, iterations=200)
+    assert q1["converged"] and q10["converged"]
+    np.testing.assert_allclose(many, one, atol=2e-3)
+    np.testing.assert_allclose(many, [-0.7, 0.45], atol=0.02)
+    spot[:, 30:40, 30:40] += 0.7
+    _, q1 = lk_translation(ref, ref_w, spot, scan_w, matrix, linear_steps=1)
+    warps.clear()
+    many, q10 = lk_translation(ref, ref_w, spot, scan_w, matrix)
+    assert q10["converged"] and not q1["converged"]
+    assert len(warps) <= 12
+    np.testing.assert_allclose(many, [-0.7, 0.45], atol=0.005)
