@@ -5,7 +5,8 @@
 For each simulated scan set (placement errors +-3 degrees, +-2 mm): the reprojection error
 of every direction (mean and max over the painting, px), and, after warp and select, the
 share of truly shadowed / highlighted observations that ``valid`` drops (recall) and the
-share of clean observations it drops. Prints one table row per case and direction summary.
+share of clean observations it drops. Prints one table row per case and direction summary, with
+the register stage's wall time and its CPU time per painting pixel (core-us/px, all threads).
 """
 
 from __future__ import annotations
@@ -76,15 +77,15 @@ def selection_scores(valid, masks, painting):
 def evaluate(root, *, size, seed, geometry, select_params=None, warp_params=None):
     scans, archive = make_case(root, size=size, seed=seed, geometry=geometry)
     scanset = load_scanset(scans)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     register.run(scanset, archive)
-    t_reg = time.perf_counter() - start
+    t_reg, cpu_reg = time.perf_counter() - start, time.process_time() - cpu
     warp.run(scanset, archive, **(warp_params or {}))
     select.run(scanset, archive, **(select_params or {}))
     reg = registration_scores(archive, scans / "truth.zarr")
     masks, painting = truth_masks(scans / "truth.zarr")
     valid = xr.open_zarr(archive)["valid"].values
-    return reg, selection_scores(valid, masks, painting), t_reg
+    return reg, selection_scores(valid, masks, painting), t_reg, cpu_reg * 1e6 / painting.size
 
 
 def kernel_accuracy(*, size=512, seed=3, shifts=((0.37, 0.61), (0.5, 0.5), (0.13, -0.29))):
@@ -155,15 +156,16 @@ def main(argv=None):
         return
     with (tempfile.TemporaryDirectory() if args.workdir is None else _kept(args.workdir)) as root:
         print("seed geometry    N   worst-mean-px worst-max-px  per-direction mean/max px"
-              "                                   shadow-recall highlight-recall clean-dropped  register-s")
+              "                                   shadow-recall highlight-recall clean-dropped  register-s "
+              "core-us/px")
         for size in args.size:
             for seed in args.seeds:
                 for geometry in args.geometry:
-                    reg, (sh, hi, clean), t_reg = evaluate(root, size=size, seed=seed, geometry=geometry,
-                                                           select_params={"method": args.method})
+                    reg, (sh, hi, clean), t_reg, core_us = evaluate(
+                        root, size=size, seed=seed, geometry=geometry, select_params={"method": args.method})
                     per = " ".join(f"{m:.2f}/{x:.2f}" for m, x in reg[1:])
                     print(f"{seed:4d} {geometry:8s} {size:5d} {reg[:, 0].max():13.3f} {reg[:, 1].max():12.3f}  "
-                          f"{per}  {sh:13.3f} {hi:16.3f} {clean:13.3f}  {t_reg:10.1f}", flush=True)
+                          f"{per}  {sh:13.3f} {hi:16.3f} {clean:13.3f}  {t_reg:10.1f} {core_us:13.2f}", flush=True)
 
 
 if __name__ == "__main__":
