@@ -298,7 +298,8 @@ def normal_equations(error, gx, gy, weight, inv_scale=None, *, gx_scan=None, gy_
         w *= weight
     gxr, gyr = gx.ravel(), gy.ravel()
     wgx, wgy, we = (w * gx).ravel(), (w * gy).ravel(), (w * e).ravel()
-    return np.array([wgx @ gxr, wgx @ gyr, wgy @ gyr, we @ gxr, we @ gyr, we @ e.ravel(), np.sum(w, dtype=np.float64)], np.float64)
+    return np.array([wgx @ gxr, wgx @ gyr, wgy @ gyr, we @ gxr, we @ gyr, we @ e.ravel(),
+                     np.sum(w, dtype=np.float64)], np.float64)
 
 
 def prepare_features(bands, saturated, *, dark=0.02, smooth_px=1.0):
