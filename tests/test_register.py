@@ -10,8 +10,8 @@ import zarr
 from scipy import ndimage
 
 from paintscan_dask.evaluation.metrics import reprojection_error
-from paintscan_dask.kernels.registration import (chromaticity, fit_affine, lk_translation, normal_equations,
-                                                 prepare_features, warp_window)
+from paintscan_dask.kernels.registration import (central_gradient, chromaticity, fit_affine, lk_translation,
+                                                 normal_equations, prepare_features, warp_window)
 from paintscan_dask.model.conventions import affine_rotation_deg, placement_affine
 from paintscan_dask.stages.register import register_archive
 
@@ -267,3 +267,10 @@ def test_lk_linear_steps_find_the_one_step_answer(monkeypatch):
     assert q10["converged"] and not q1["converged"]
     assert len(warps) <= 12
     np.testing.assert_allclose(many, [-0.7, 0.45], atol=0.005)
+
+
+def test_central_gradient_is_numpys():
+    values = np.random.default_rng(7).random((5, 9, 3)).astype(np.float32)
+    for got, expected in zip(central_gradient(values), np.gradient(values, axis=(0, 1))):
+        assert got.dtype == np.float32
+        np.testing.assert_array_equal(got, expected)

@@ -163,6 +163,23 @@ def warp_channels(window, matrix, shape, *, flags=cv2.INTER_CUBIC):
     return out
 
 
+def central_gradient(values):
+    """``np.gradient(values, axis=(0, 1))`` of an (h, w, ...) array (h, w >= 2), the same values, in fewer passes.
+
+    Central differences ``(f[i+1] - f[i-1]) / 2`` inside, one-sided differences at the edges.
+    """
+    gy, gx = np.empty_like(values), np.empty_like(values)
+    np.subtract(values[2:], values[:-2], out=gy[1:-1])
+    gy[1:-1] *= 0.5
+    np.subtract(values[1], values[0], out=gy[0])
+    np.subtract(values[-1], values[-2], out=gy[-1])
+    np.subtract(values[:, 2:], values[:, :-2], out=gx[:, 1:-1])
+    gx[:, 1:-1] *= 0.5
+    np.subtract(values[:, 1], values[:, 0], out=gx[:, 0])
+    np.subtract(values[:, -1], values[:, -2], out=gx[:, -1])
+    return gy, gx
+
+
 def structure_tensor(weight, gx, gy):
     """The 2 x 2 weighted sum of gradient products ``[[gx gx, gx gy], [gx gy, gy gy]]`` over all channels."""
     return np.array([[np.sum(weight * gx * gx), np.sum(weight * gx * gy)],
@@ -213,7 +230,7 @@ def lk_translation(ref, ref_weight, scan, scan_weight, matrix, *, iterations=30,
     scan = np.ascontiguousarray(np.moveaxis(np.asarray(scan, np.float32), 0, -1))
     scan_weight = np.asarray(scan_weight, np.float32)
     whole = bool(np.all(scan_weight == 1))  # the warped weight is then 1 everywhere (edges replicated)
-    gy_ref, gx_ref = np.gradient(ref, axis=(0, 1))
+    gy_ref, gx_ref = central_gradient(ref)
     converged, h_mat, rms = False, np.zeros((2, 2)), np.nan
     sigma = inv_scale = None
     ref_weight = ref_weight * coverage(matrix, slice(0, shape[0]), slice(0, shape[1]), scan.shape[:2], margin=3.0)
@@ -225,7 +242,7 @@ def lk_translation(ref, ref_weight, scan, scan_weight, matrix, *, iterations=30,
             scan_weight, m, (shape[1], shape[0]), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_REPLICATE) > 0.999)
         error = ref - features
-        gy_scan, gx_scan = np.gradient(features, axis=(0, 1))
+        gy_scan, gx_scan = central_gradient(features)
         gx, gy = 0.5 * (gx_scan + gx_ref), 0.5 * (gy_scan + gy_ref)
         used = weight > 0
         if used.mean() < 0.1:
@@ -241,10 +258,10 @@ def lk_translation(ref, ref_weight, scan, scan_weight, matrix, *, iterations=30,
             sums = normal_equations(error, gx, gy, weight, inv_scale if robust else None, gx_scan=gx_scan,
                                     gy_scan=gy_scan, dv=dv)
             h_mat = np.array([[sums[0], sums[1]], [sums[1], sums[2]]])
-            try:
-                step = np.linalg.solve(h_mat, sums[3:5])
-            except np.linalg.LinAlgError:
+            det = sums[0] * sums[2] - sums[1] * sums[1]
+            if not det > 0:  # H is positive semi-definite: singular, or NaN
                 return failed
+            step = np.array([sums[2] * sums[3] - sums[1] * sums[4], sums[0] * sums[4] - sums[1] * sums[3]]) / det
             if inner == 0:
                 rms = float(np.sqrt(sums[5] / max(sums[6], 1e-9)))
             dv += np.clip(step, -1.0, 1.0)
