@@ -38,6 +38,7 @@ from __future__ import annotations
 import functools
 import warnings
 
+import numba
 import numpy as np
 from scipy import fft, ndimage
 
@@ -179,47 +180,135 @@ def residual_scale_um(p, q, *, pitch_mm: float) -> float:
 
 def robust_poisson(p, q, *, pitch_mm: float, scale_um: float | None, iterations: int = DEFAULT_ROBUST_ITERATIONS,
                    weight_floor: float = DEFAULT_WEIGHT_FLOOR, rtol: float = 1e-4,
-                   maxiter: int = 1000) -> np.ndarray:
+                   maxiter: int = 1000, compiled: bool = True) -> np.ndarray:
     """Height (um, mean 0) that gives links which disagree with the rest a lower weight (Cauchy M-estimator).
 
     Starts from ``dct_poisson``; each of ``iterations`` rounds weights every link by
     ``w = 1 / (1 + (r / (2.385 scale_um))^2)`` (r its residual ``D z - g``; 2.385 gives 95 %
     efficiency on Gaussian residuals), floored at ``weight_floor`` (the conditioning of the solve),
     and solves the weighted least squares by conjugate gradients preconditioned with the DCT
-    solver, warm-started from the last round. A wrong slope that the others contradict (curl) is
-    then bridged by its neighbours instead of being spread into a bump; a consistent wall keeps
-    its weight. A link to a hole (NaN in p or q) has no measured slope: it gets the floor weight.
-    Without a positive ``scale_um`` or with 0 ``iterations``: ``dct_poisson``.
+    solver, warm-started from the last round, until ``|D^T W (g - D z)| <= rtol |D^T W g|``. A wrong
+    slope that the others contradict (curl) is then bridged by its neighbours instead of being
+    spread into a bump; a consistent wall keeps its weight. A link to a hole (NaN in p or q) has no
+    measured slope: it gets the floor weight. Without a positive ``scale_um`` or with 0
+    ``iterations``: ``dct_poisson``. ``compiled`` runs the conjugate gradients in fused numba loops
+    (``_pcg``); ``False`` runs scipy's ``cg``, the reference (the same iterations, to rounding).
     See Durou, Aujol, Courteille (2009) and Queau et al. (2018).
     """
-    from scipy.sparse.linalg import LinearOperator, cg
-
     gx, gy = _links(p, q, pitch_mm)
     z = _inverse_laplacian(_adjoint_difference(gx, gy))
-    shape = z.shape
     if iterations <= 0 or scale_um is None or not scale_um > 0:
         return z
     hole = ~(np.isfinite(p) & np.isfinite(q))
     hole_x, hole_y = hole[:, 1:] | hole[:, :-1], hole[1:, :] | hole[:-1, :]
     c = 2.385 * float(scale_um)
-    operator = (shape[0] * shape[1],) * 2
-    precondition = LinearOperator(operator, matvec=lambda r: _inverse_laplacian(r.reshape(shape), np.float32).ravel())
+    solve = _pcg if compiled else _scipy_cg
     for _ in range(int(iterations)):
         dx, dy = _differences(z)
         wx = np.maximum(np.where(hole_x, 0.0, 1.0 / (1.0 + ((dx - gx) / c) ** 2)), weight_floor)
         wy = np.maximum(np.where(hole_y, 0.0, 1.0 / (1.0 + ((dy - gy) / c) ** 2)), weight_floor)
-
-        def normal_matrix(v, wx=wx, wy=wy):
-            vx, vy = _differences(v.reshape(shape))
-            return _adjoint_difference(wx * vx, wy * vy).ravel()
-
-        z, info = cg(LinearOperator(operator, matvec=normal_matrix), _adjoint_difference(wx * gx, wy * gy).ravel(),
-                     x0=z.ravel(), rtol=rtol, maxiter=maxiter, M=precondition)
+        z, info = solve(wx, wy, _adjoint_difference(wx * gx, wy * gy), z, rtol=rtol, maxiter=maxiter)
         if info > 0:
             warnings.warn(f"robust integration: conjugate gradients stopped after {info} iterations "
                           f"short of rtol={rtol}", RuntimeWarning, stacklevel=2)
-        z = z.reshape(shape)
     return z - z.mean()
+
+
+def _scipy_cg(wx, wy, b, z, *, rtol, maxiter):
+    """``D^T W D z = b`` (W the link weights wx, wy) by scipy's preconditioned conjugate gradients from z."""
+    from scipy.sparse.linalg import LinearOperator, cg
+
+    shape = z.shape
+    operator = (z.size,) * 2
+
+    def normal_matrix(v):
+        vx, vy = _differences(v.reshape(shape))
+        return _adjoint_difference(wx * vx, wy * vy).ravel()
+
+    precondition = LinearOperator(operator, matvec=lambda r: _inverse_laplacian(r.reshape(shape), np.float32).ravel())
+    z, info = cg(LinearOperator(operator, matvec=normal_matrix), b.ravel(), x0=z.ravel(), rtol=rtol, maxiter=maxiter,
+                 M=precondition)
+    return z.reshape(shape), info
+
+
+def _pcg(wx, wy, b, z, *, rtol, maxiter):
+    """``_scipy_cg``'s iterations (the same updates and stopping rule), each vector step one fused loop.
+
+    Returns the solution and 0, or ``maxiter`` if it stopped short of ``rtol``.
+    """
+    z = np.array(z, dtype=np.float64)
+    r = np.empty_like(z)
+    _weighted_laplacian(z, wx, wy, r)
+    r = b - r
+    threshold = rtol * np.sqrt(_dot(b, b))
+    if threshold == 0.0:
+        return b.copy(), 0
+    direction = np.zeros_like(z)
+    product = np.empty_like(z)
+    rho_prev = 1.0
+    rr = _dot(r, r)
+    for _ in range(int(maxiter)):
+        if np.sqrt(rr) < threshold:
+            return z, 0
+        pre = _inverse_laplacian(r, np.float32)
+        rho = _dot(r, pre)
+        _update_direction(direction, pre, rho / rho_prev)
+        alpha = rho / _weighted_laplacian(direction, wx, wy, product)
+        rr = _step(z, r, direction, product, alpha)
+        rho_prev = rho
+    return z, int(maxiter)
+
+
+@numba.njit(nogil=True, cache=True)
+def _weighted_laplacian(v, wx, wy, out):
+    """``out = D^T W D v`` (the weighted 5-point Laplacian, natural boundary); returns ``v . out``."""
+    rows, cols = v.shape
+    total = 0.0
+    for i in range(rows):
+        for j in range(cols):
+            x = v[i, j]
+            s = 0.0
+            if j > 0:
+                s += wx[i, j - 1] * (x - v[i, j - 1])
+            if j < cols - 1:
+                s += wx[i, j] * (x - v[i, j + 1])
+            if i > 0:
+                s += wy[i - 1, j] * (x - v[i - 1, j])
+            if i < rows - 1:
+                s += wy[i, j] * (x - v[i + 1, j])
+            out[i, j] = s
+            total += x * s
+    return total
+
+
+@numba.njit(nogil=True, cache=True)
+def _dot(a, b):
+    """``sum(a * b)`` of two arrays of one shape."""
+    a, b = a.ravel(), b.ravel()
+    total = 0.0
+    for k in range(a.size):
+        total += a[k] * b[k]
+    return total
+
+
+@numba.njit(nogil=True, cache=True)
+def _update_direction(direction, pre, beta):
+    """``direction = pre + beta direction`` in place."""
+    d, z = direction.ravel(), pre.ravel()
+    for k in range(d.size):
+        d[k] = z[k] + beta * d[k]
+
+
+@numba.njit(nogil=True, cache=True)
+def _step(x, r, direction, product, alpha):
+    """``x += alpha direction``, ``r -= alpha product`` in place; returns ``r . r``."""
+    xs, rs, d, ad = x.ravel(), r.ravel(), direction.ravel(), product.ravel()
+    total = 0.0
+    for k in range(xs.size):
+        xs[k] += alpha * d[k]
+        rs[k] -= alpha * ad[k]
+        total += rs[k] * rs[k]
+    return total
 
 
 def block_mean(a, factor: int) -> np.ndarray:
@@ -234,10 +323,14 @@ def block_mean(a, factor: int) -> np.ndarray:
     return np.nanmean(pad.reshape(cr, factor, cc, factor), axis=(1, 3))
 
 
-def upsample(coarse, factor: int, shape) -> np.ndarray:
-    """Bilinear value of a coarse-cell field at fine pixel centres (edge cells extended)."""
-    rows = (np.arange(shape[0]) - (factor - 1) / 2.0) / factor
-    cols = (np.arange(shape[1]) - (factor - 1) / 2.0) / factor
+def upsample(coarse, factor: int, shape, *, origin_px=(0, 0)) -> np.ndarray:
+    """Bilinear value of a coarse-cell field at fine pixel centres (edge cells extended).
+
+    The fine pixel (i, j) sits at ``origin_px + (i, j)`` px from the corner of the first coarse cell:
+    coarse coordinate ``(origin_px + i - (factor - 1) / 2) / factor``.
+    """
+    rows = (np.arange(shape[0]) + origin_px[0] - (factor - 1) / 2.0) / factor
+    cols = (np.arange(shape[1]) + origin_px[1] - (factor - 1) / 2.0) / factor
     coarse = np.asarray(coarse, dtype=np.float64)
 
     # separable linear interpolation: first along rows, then columns
@@ -276,23 +369,37 @@ def pinned_window(p, q, target_coarse, *, pitch_mm: float, coarse_factor: int, s
     target_coarse : (ceil(rows/f), ceil(cols/f)) array_like
         The coarse global height (plus laser correction) on the window's cells.
     scale_um, iterations, weight_floor
-        The window's own solve is ``robust_poisson`` with these (plain least squares
-        without a scale or with 0 iterations); the coarse one stays least squares.
+        As in ``window_fine_part``.
     gain : float
         Relief gain g of the fine part (``kernels.laser_fusion``); the target then carries the rest.
 
     Returns
     -------
     ndarray (rows, cols) float64
-        ``g fine + upsample(target)``, ``fine = fine_part(z_w, z_cw)`` (module notes).
+        ``g fine + upsample(target)``, ``fine = window_fine_part(p, q)`` (module notes).
+    """
+    f = int(coarse_factor)
+    target_coarse = np.asarray(target_coarse, dtype=np.float64)
+    cells = tuple(-(-n // f) for n in np.shape(p))
+    if target_coarse.shape != cells:
+        raise ValueError(f"coarse target {target_coarse.shape} does not cover the window's cells {cells}")
+    fine = window_fine_part(p, q, pitch_mm=pitch_mm, coarse_factor=f, scale_um=scale_um, iterations=iterations,
+                            weight_floor=weight_floor)
+    return gain * fine + upsample(target_coarse, f, fine.shape)
+
+
+def window_fine_part(p, q, *, pitch_mm: float, coarse_factor: int, scale_um: float | None = None,
+                     iterations: int = 0, weight_floor: float = DEFAULT_WEIGHT_FLOOR) -> np.ndarray:
+    """What one window's solve holds beyond its coarse solve: ``fine_part(z_w, z_cw)`` (module notes).
+
+    ``z_w`` is ``robust_poisson`` of the window with ``scale_um``, ``iterations``, ``weight_floor``
+    (plain least squares without a scale or with 0 iterations), ``z_cw`` the least-squares
+    ``coarse_height`` of its ``coarse_factor`` blocks; the window's top-left pixel sits on a
+    coarse-cell corner. Returns (rows, cols) float64 um, mean 0; it does not depend on the target.
     """
     f = int(coarse_factor)
     z = robust_poisson(p, q, pitch_mm=pitch_mm, scale_um=scale_um, iterations=iterations, weight_floor=weight_floor)
-    z_cw = coarse_height(p, q, pitch_mm=pitch_mm, factor=f)
-    target_coarse = np.asarray(target_coarse, dtype=np.float64)
-    if target_coarse.shape != z_cw.shape:
-        raise ValueError(f"coarse target {target_coarse.shape} does not cover the window's cells {z_cw.shape}")
-    return gain * fine_part(z, z_cw, f) + upsample(target_coarse, f, z.shape)
+    return fine_part(z, coarse_height(p, q, pitch_mm=pitch_mm, factor=f), f)
 
 
 def fine_part(z, z_coarse, factor: int) -> np.ndarray:

@@ -39,7 +39,7 @@ from paintscan_dask.io.blockstore import store_blocks
 from paintscan_dask.kernels.integration import (DEFAULT_MAX_SLOPE_DEG, DEFAULT_ROBUST_ITERATIONS,
                                                 DEFAULT_WEIGHT_FLOOR, bilinear_at, block_mean, coarse_height,
                                                 dct_poisson, fine_part, gradients_from_normals, hole_free,
-                                                pinned_window, residual_scale_um, robust_poisson, upsample)
+                                                residual_scale_um, robust_poisson, upsample, window_fine_part)
 from paintscan_dask.kernels.laser_fusion import LASER_FUSIONS, coarse_target
 from paintscan_dask.parameters import Choice, Integer, Number, check_choice
 from paintscan_dask.stages.observations import stored
@@ -146,16 +146,91 @@ def _ramp(n, b, has_lo, has_hi):
     return w
 
 
-def _stage_pinned(p, q, target, *, pitch_mm, coarse_factor, halo, blend, core_chunks, window, block_info=None):
-    """map_overlap stage 1: pinned solution of the window, kept on the chunk + ``blend`` px."""
+def _stage_fine(p, q, *, pitch_mm, coarse_factor, halo, blend, core_chunks, window, block_info=None):
+    """map_overlap stage 1: ``window_fine_part`` of the window, kept on the chunk + ``blend`` px (float32)."""
     info = block_info[0]
     loc, nblocks = info["chunk-location"], info["num-chunks"]
-    z = pinned_window(p, q, target, pitch_mm=pitch_mm, coarse_factor=coarse_factor, **window)
+    fine = window_fine_part(p, q, pitch_mm=pitch_mm, coarse_factor=coarse_factor, **window)
     lo = [loc[a] > 0 for a in range(2)]
     hi = [loc[a] < nblocks[a] - 1 for a in range(2)]
     core = [core_chunks[a][loc[a]] for a in range(2)]
     sl = tuple(slice(halo * lo[a] - blend * lo[a], halo * lo[a] + core[a] + blend * hi[a]) for a in range(2))
-    return z[sl]
+    return fine[sl].astype(np.float32)
+
+
+def _tile_weights(x, sizes, blend):
+    """The tiles (block index, weight, index in the tile) that the blend gives pixel ``x`` of one axis.
+
+    The same weights as ``_stage_blend``: the own tile ``_ramp``, a neighbour the rest within ``blend``
+    px of a shared border; tile k starts ``blend`` px before its block unless it is the first.
+    """
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    k = int(np.searchsorted(starts, x, side="right") - 1)
+    last = len(sizes) - 1
+    local = x - starts[k]
+    own = float(_ramp(sizes[k], blend, k > 0, k < last)[local])
+
+    def index(j):
+        return int(x - starts[j] + blend * (j > 0))
+    out = [(k, own, index(k))]
+    if k > 0 and local < blend:
+        out.append((k - 1, 1.0 - own, index(k - 1)))
+    if k < last and local >= sizes[k] - blend:
+        out.append((k + 1, 1.0 - own, index(k + 1)))
+    return out
+
+
+def _bilinear_nodes(coords, n):
+    """Lower node, upper node and weight of the upper one of ``bilinear_at`` (edges extended) on an axis of n px."""
+    c = np.clip(coords, 0, n - 1)
+    lower = np.clip(np.floor(c).astype(int), 0, max(n - 2, 0))
+    return lower, np.minimum(lower + 1, n - 1), c - lower
+
+
+def _tiled_at(rc, tiles, coarse, *, core_chunks, blend, coarse_factor):
+    """Bilinear value at points (row, col) px of the blended fine tiles (``_stage_blend``) plus
+    ``upsample(coarse, coarse_factor)``: the tiled height before the laser fusion.
+
+    Computes only the tiles that hold the points' nodes. Returns the values (n,) and those tiles,
+    ``{(i, j): ndarray}``.
+    """
+    rc = np.asarray(rc, dtype=np.float64)
+    shape = tuple(sum(sizes) for sizes in core_chunks)
+    nodes = [_bilinear_nodes(rc[:, a], shape[a]) for a in range(2)]
+    weights = [{int(v): _tile_weights(int(v), core_chunks[a], blend) for v in np.concatenate(nodes[a][:2])}
+               for a in range(2)]
+    pixels = [(int(r), int(c)) for lr, lc in ((0, 0), (0, 1), (1, 0), (1, 1))
+              for r, c in zip(nodes[0][lr], nodes[1][lc])]
+    needed = sorted({(ti, tj) for r, c in pixels for ti, _, _ in weights[0][r] for tj, _, _ in weights[1][c]})
+    computed = dict(zip(needed, dask.compute(*[tiles.blocks[key] for key in needed])))
+
+    def value(r, c):
+        up = bilinear_at(coarse, (np.array([[r, c]], dtype=np.float64) - (coarse_factor - 1) / 2.0) / coarse_factor)
+        return float(up[0]) + sum(wr * wc * float(computed[ti, tj][li, lj])
+                                  for ti, wr, li in weights[0][r] for tj, wc, lj in weights[1][c])
+    out = np.empty(len(rc))
+    for k in range(len(rc)):
+        (r0, r1, tr), (c0, c1, tc) = ((nodes[a][0][k], nodes[a][1][k], nodes[a][2][k]) for a in range(2))
+        out[k] = ((1 - tr) * ((1 - tc) * value(r0, c0) + tc * value(r0, c1))
+                  + tr * ((1 - tc) * value(r1, c0) + tc * value(r1, c1)))
+    return out, computed
+
+
+def _with_blocks(array, computed):
+    """``array`` with the blocks in ``computed`` ({block index: ndarray}) taken as given, not recomputed."""
+    if not computed:
+        return array
+    rows, cols = array.numblocks
+    return da.block([[da.from_array(computed[i, j], chunks=-1) if (i, j) in computed else array.blocks[i, j]
+                      for j in range(cols)] for i in range(rows)])
+
+
+def _stage_height(fine, target, *, coarse_factor, gain, halo, block_info=None):
+    """``gain fine + upsample(target)`` on one block; ``target`` holds its coarse cells and ``halo[a]`` (0 or 1)
+    cells beyond each border along axis a that the block shares with another."""
+    loc = block_info[0]["chunk-location"]
+    origin = [coarse_factor * halo[a] * (loc[a] > 0) for a in range(2)]
+    return (gain * fine + upsample(target, coarse_factor, fine.shape, origin_px=origin)).astype(np.float32)
 
 
 def _stage_blend(x, *, blend, core_chunks, block_info=None):
@@ -281,55 +356,35 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
         scale_um = sample_residual_scale(p, q, pitch_mm=pitch_mm)
     robust = {"scale_um": scale_um, "iterations": int(robust_iterations), "weight_floor": float(weight_floor)}
 
-    def heights_in(pw, qw, tw, rc):
-        zw = pinned_window(pw, qw, tw, pitch_mm=pitch_mm, coarse_factor=f, **robust)
-        return bilinear_at(zw, np.asarray(rc, dtype=np.float64))
+    ext_chunks = tuple(tuple(s + blend * (i > 0) + blend * (i < len(sizes) - 1) for i, s in enumerate(sizes))
+                       for sizes in p.chunks)
+    fine_depth = axis_depths(p.chunks, depth)
+    tiles = da.map_overlap(
+        _stage_fine, p, q, depth=[fine_depth] * 2, boundary="none", trim=False, chunks=ext_chunks,
+        dtype=np.float32, pitch_mm=pitch_mm, coarse_factor=f, halo=depth, blend=blend, core_chunks=p.chunks,
+        window=robust, name="paintscan-height-fine-" + tokenize(p, q, pitch_mm, f, depth, robust))
+    computed = {}
 
     def heights_at(rc):
-        """The tiled solution at points (row, col), from pinned windows of 2 ``half`` px a side on a grid
-        of step ``half``, clamped inside the painting: each point takes the window it sits nearest the
-        middle of, at least ``half / 2 >= depth`` px from any edge inside the painting (the tiles' halo),
-        and points share windows (on a painting of at most 2 ``half`` px a side, one for all)."""
-        half = max(256, 2 * depth) // f * f
-
-        def origin(v, size):
-            last = max(0, size - 2 * half) // f * f
-            return min(max(0, int(round((v - half) / half))) * half, last)
-
-        windows = {}
-        for i, (r, c) in enumerate(rc):
-            r0, c0 = origin(r, p.shape[0]), origin(c, p.shape[1])
-            key = (r0, min(p.shape[0], r0 + 2 * half), c0, min(p.shape[1], c0 + 2 * half))
-            windows.setdefault(key, []).append(i)
-        jobs = []
-        for (r0, r1, c0, c1), members in windows.items():
-            tw = z_c[r0 // f:-(-r1 // f), c0 // f:-(-c1 // f)]
-            local = [(rc[i][0] - r0, rc[i][1] - c0) for i in members]
-            jobs.append(dask.delayed(heights_in)(p[r0:r1, c0:c1], q[r0:r1, c0:c1], tw, local))
-        out = np.empty(len(rc), dtype=np.float64)
-        for members, values in zip(windows.values(), dask.compute(*jobs)):
-            out[members] = values
-        return out
+        """``_tiled_at``; the tiles it computes are kept for the height itself."""
+        values, tiles_done = _tiled_at(rc, tiles, z_c, core_chunks=p.chunks, blend=blend, coarse_factor=f)
+        computed.update(tiles_done)
+        return values
 
     target, fusion = coarse_target(z_c, laser, pitch_mm=pitch_mm, coarse_factor=f, fine_shape=p.shape,
                                    fusion=laser_fusion, cutoff_mm=cutoff_mm, cutoff_factor=cutoff_factor,
                                    smoothing=smoothing, fine_heights_at=heights_at, relief_gain=relief_gain)
     target_da = da.from_array(target, chunks=coarse_chunks, name="paintscan-coarse-height-" + tokenize(target))
-    pinning = {**robust, "gain": fusion["relief_gain"]}
-
-    ext_chunks = tuple(tuple(s + blend * (i > 0) + blend * (i < len(sizes) - 1) for i, s in enumerate(sizes))
-                       for sizes in p.chunks)
-    token = tokenize(p, q, target, pitch_mm, f, depth, pinning)
-    fine_depth = axis_depths(p.chunks, depth)
-    pinned = da.map_overlap(
-        _stage_pinned, p, q, target_da,
-        depth=[fine_depth] * 2 + [{axis: d // f for axis, d in fine_depth.items()}],
-        boundary="none", trim=False, chunks=ext_chunks, dtype=np.float64, align_arrays=False,
-        pitch_mm=pitch_mm, coarse_factor=f, halo=depth, blend=blend, core_chunks=p.chunks, window=pinning,
-        name="paintscan-height-tiles-" + token)
+    gain = float(fusion["relief_gain"])
+    fine = da.map_overlap(
+        _stage_blend, _with_blocks(tiles, computed), depth=axis_depths(p.chunks, blend), boundary="none",
+        trim=False, chunks=p.chunks, dtype=np.float32, blend=blend, core_chunks=p.chunks,
+        name="paintscan-height-blend-" + tokenize(tiles.name, blend))
+    coarse_depth = axis_depths(coarse_chunks, 1)
     height = da.map_overlap(
-        _stage_blend, pinned, depth=axis_depths(p.chunks, blend), boundary="none", trim=False, chunks=p.chunks,
-        dtype=np.float32, blend=blend, core_chunks=p.chunks, name="paintscan-height-" + token)
+        _stage_height, fine, target_da, depth=[{0: 0, 1: 0}, coarse_depth], boundary="none", trim=False,
+        chunks=p.chunks, dtype=np.float32, align_arrays=False, coarse_factor=f, gain=gain,
+        halo=(coarse_depth[0], coarse_depth[1]), name="paintscan-height-" + tokenize(fine.name, target, gain))
     if return_info:
         return height, {"coarse_factor": f, **fusion, "overlap": depth, "blend_px": 2 * blend,
                         "robust_iterations": int(robust_iterations), "robust_scale_um": scale_um,
