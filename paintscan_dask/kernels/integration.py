@@ -153,9 +153,10 @@ def _inverse_laplacian(div, dtype=np.float64):
     ``dtype`` float32 halves the cost of the transforms (the conjugate gradients' preconditioner,
     which need not be exact); the result is float64 either way.
     """
-    spectrum = fft.dctn(np.asarray(div, dtype=dtype), type=2, norm="ortho", workers=1)
+    values = np.array(div, dtype=dtype)
+    spectrum = fft.dctn(values, type=2, norm="ortho", workers=1, overwrite_x=True)
     spectrum *= _inverse_eigenvalues(div.shape, np.dtype(dtype))
-    return fft.idctn(spectrum, type=2, norm="ortho", workers=1).astype(np.float64, copy=False)
+    return fft.idctn(spectrum, type=2, norm="ortho", workers=1, overwrite_x=True).astype(np.float64, copy=False)
 
 
 @functools.lru_cache(maxsize=8)
