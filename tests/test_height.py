@@ -284,3 +284,67 @@ def test_robust_integration_bridges_wrong_slopes_and_keeps_a_steep_wall():
     assert err["plain"].max() > 100  # least squares spreads the two into a bump
     assert err["robust"].mean() < 0.4 * err["plain"].mean()
     assert abs(step["robust"]) < 5.0, step  # the wall keeps its 200 um
+
+
+def test_compiled_conjugate_gradients_agree_with_scipy_on_an_odd_shape():
+    from paintscan_dask.kernels.integration import _adjoint_difference, _differences, _weighted_laplacian
+
+    z, p, q = noisy_relief(160, seed=3)
+    p, q = p[:97, :131].copy(), q[:97, :131].copy()
+    rng = np.random.default_rng(3)
+    p[rng.random(p.shape) < 0.01] = np.nan
+    bad = rng.random(p.shape) < 0.01
+    p[bad] += 2.0  # wrong slopes that the robust round bridges
+    scale = residual_scale_um(p, q, pitch_mm=PITCH)
+    compiled = robust_poisson(p, q, pitch_mm=PITCH, scale_um=scale, iterations=2)
+    reference = robust_poisson(p, q, pitch_mm=PITCH, scale_um=scale, iterations=2, compiled=False)
+    assert np.abs(compiled - reference).max() <= 1e-6 * np.abs(reference).max()
+    assert np.abs(compiled - dct_poisson(p, q, pitch_mm=PITCH)).max() > 10  # the round did something
+    v = rng.normal(size=(97, 131))
+    wx, wy = rng.random((97, 130)), rng.random((96, 131))
+    out = np.empty_like(v)
+    vx, vy = _differences(v)
+    expected = _adjoint_difference(wx * vx, wy * vy)
+    assert _weighted_laplacian(v, wx, wy, out) == pytest.approx(float(np.sum(v * expected)), rel=1e-12)
+    np.testing.assert_allclose(out, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_laser_points_read_the_tiled_solution_and_no_tile_is_solved_twice(monkeypatch):
+    import paintscan_dask.stages.height as stage
+
+    z, p, q = noisy_relief(360, seed=5)
+    p, q = p[:, :330], q[:, :330]
+    chunks = (128, 96)
+    # points in blend bands, on a corner of four tiles, on the painting's last row and column
+    rc = np.array([[127.5, 95.2], [100.0, 200.0], [250.3, 191.7], [359.0, 329.0], [0.0, 40.4], [300.2, 10.0],
+                   [140.0, 120.0], [30.0, 300.0], [200.0, 250.0]])
+    laser = np.column_stack([rc[:, 1] * PITCH, rc[:, 0] * PITCH, np.full(len(rc), 50.0)])
+    seen, calls = {}, []
+    coarse_target = stage.coarse_target
+    window_fine_part = stage.window_fine_part
+
+    def capture(*args, fine_heights_at, **kwargs):
+        def at(points):
+            seen["points"], seen["values"] = points, fine_heights_at(points)
+            return seen["values"]
+        return coarse_target(*args, fine_heights_at=at, **kwargs)
+
+    def counted(p, *args, **kwargs):
+        calls.append(p.shape)
+        return window_fine_part(p, *args, **kwargs)
+    monkeypatch.setattr(stage, "coarse_target", capture)
+    monkeypatch.setattr(stage, "window_fine_part", counted)
+
+    def tiled(**kwargs):
+        return height_dask(gradients=(da.from_array(p, chunks=chunks), da.from_array(q, chunks=chunks)),
+                           pitch_mm=PITCH, overlap=32, coarse_factor=4, scale_um=0.5, **kwargs)
+    with dask.config.set(scheduler="threads"):
+        fused = tiled(laser=laser)
+        assert 0 < len(calls) < fused.numblocks[0] * fused.numblocks[1]  # only the tiles the points need
+        fused.compute()
+        solved = [shape for shape in calls if min(shape) > 1]  # dask probes with tiny blocks
+        assert len(solved) == fused.numblocks[0] * fused.numblocks[1], calls
+        plain = tiled().compute()
+    np.testing.assert_allclose(seen["points"], rc)
+    expected = ndimage.map_coordinates(plain.astype(np.float64), [rc[:, 0], rc[:, 1]], order=1, mode="nearest")
+    np.testing.assert_allclose(seen["values"], expected, atol=1e-3)
