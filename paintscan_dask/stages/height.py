@@ -7,21 +7,25 @@ are checked against); ``run`` reads ``normal`` and the laser points from the arc
 
 A tile solved alone differs from the global solution by a harmonic field driven by the
 non-integrable part of the slopes on its border: rough near the border, smooth (tilt, bowl) inside.
-Three steps remove both parts:
+Four steps remove both parts:
 
 1. *Coarse global solve.* The slopes are block-averaged by ``coarse_factor`` f (a power of two; the
-   grid at most ``DEFAULT_COARSE_MAX_PX`` a side) and integrated in memory: ``z_c``. The laser
-   fusion turns it into the coarse target (``kernels.laser_fusion.coarse_target``).
-2. *Pinned tiles.* Each chunk is solved on its window (the chunk plus ``overlap`` px each side,
-   ``map_overlap`` with ``boundary="none"``) and takes its low frequencies from the target
-   (``kernels.integration.pinned_window``). The window's own block-averaged slopes go through the
-   same coarse operator as the painting's, so its discretisation error cancels and only the
-   window's missing global context is added; with robust integration the window's solve is
-   weighted and the coarse one is not, so the cancellation is no longer exact.
-3. *Blend.* Each pinned tile is kept on its chunk plus ``overlap/2`` px; across every chunk border
-   the raised cosine ``w(t) = (1 + sin(pi t / overlap)) / 2`` (t the signed distance from the
-   border, ``|t| <= overlap/2``) fades one tile into the next: a partition of unity, so no seam,
-   and the rough outer ``overlap/2`` px of each window is never used.
+   grid at most ``DEFAULT_COARSE_MAX_PX`` a side) and integrated in memory: ``z_c``.
+2. *Fine tiles.* Each chunk is solved on its window (the chunk plus ``overlap`` px each side,
+   ``map_overlap`` with ``boundary="none"``) and keeps what its solve holds beyond the solve of its
+   own block-averaged slopes (``kernels.integration.window_fine_part``): the window's block-averaged
+   slopes go through the same coarse operator as the painting's, so its discretisation error cancels
+   and only the window's missing global context is left to the target; with robust integration the
+   window's solve is weighted and the coarse one is not, so the cancellation is no longer exact.
+3. *Blend.* Each tile is kept on its chunk plus ``overlap/2`` px; across every chunk border the
+   raised cosine ``w(t) = (1 + sin(pi t / overlap)) / 2`` (t the signed distance from the border,
+   ``|t| <= overlap/2``) fades one tile into the next: a partition of unity, so no seam, and the
+   rough outer ``overlap/2`` px of each window is never used.
+4. *Coarse target.* The laser fusion (``kernels.laser_fusion.coarse_target``) compares the laser
+   heights with the tiled solution ``blend(fine) + up(z_c)`` at the points (only the tiles that
+   hold them are solved for it, and kept) and gives the coarse target and the relief gain g; the
+   height is ``g blend(fine) + up(target)``, the same as blending the pinned windows of
+   ``kernels.integration.pinned_window`` (the blend is linear and its weights sum to 1).
 """
 
 from __future__ import annotations
@@ -315,7 +319,8 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
     -------
     dask.array.Array (y, x) float32
         Height in um, in the blocks of ``chunking.halo_blocks``. Building it runs the coarse
-        global solve (a small computation: block means of the slopes) now.
+        global solve (a small computation: block means of the slopes) now, and with laser points
+        the tiles that hold them (module notes, step 4), which the array then holds in memory.
     """
     check_choice("laser_fusion", laser_fusion, LASER_FUSIONS)
     if (normal is None) == (gradients is None):
