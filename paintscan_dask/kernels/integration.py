@@ -53,6 +53,11 @@ DEFAULT_ROBUST_ITERATIONS = 1
 """One reweighting round: mean / largest height error 10.7 / 160 um against 13.2 / 184 um by least
 squares on a 2048 px painting (seed 8513); three rounds give 10.0 / 159 um in three times the time."""
 
+DEFAULT_CG_RTOL = 1e-3
+"""Relative residual at which the robust round's conjugate gradients stop: 19 iterations on a 768 px
+window against 67 at 1e-4, and the same height error on a 2048 px painting (seed 4242: mean / largest
+9.17 / 109 um against 9.18 / 111 um)."""
+
 DEFAULT_WEIGHT_FLOOR = 1e-5
 """Floor of the robust weights, for the conditioning of the conjugate gradients; a higher one lets
 a wrong normal pull its neighbours: largest height error 142 / 117 um (lamps same side / opposite,
@@ -180,7 +185,7 @@ def residual_scale_um(p, q, *, pitch_mm: float) -> float:
 
 
 def robust_poisson(p, q, *, pitch_mm: float, scale_um: float | None, iterations: int = DEFAULT_ROBUST_ITERATIONS,
-                   weight_floor: float = DEFAULT_WEIGHT_FLOOR, rtol: float = 1e-4,
+                   weight_floor: float = DEFAULT_WEIGHT_FLOOR, rtol: float = DEFAULT_CG_RTOL,
                    maxiter: int = 1000, compiled: bool = True) -> np.ndarray:
     """Height (um, mean 0) that gives links which disagree with the rest a lower weight (Cauchy M-estimator).
 
