@@ -348,3 +348,20 @@ def test_laser_points_read_the_tiled_solution_and_no_tile_is_solved_twice(monkey
     np.testing.assert_allclose(seen["points"], rc)
     expected = ndimage.map_coordinates(plain.astype(np.float64), [rc[:, 0], rc[:, 1]], order=1, mode="nearest")
     np.testing.assert_allclose(seen["values"], expected, atol=1e-3)
+
+
+def test_tiles_without_overlap_are_the_pinned_windows_of_their_blocks():
+    from paintscan_dask.kernels.integration import coarse_height, pinned_window
+
+    z, p, q = noisy_relief(200, seed=6)
+    p, q = p[:, :179], q[:, :179]
+    got = height_dask(gradients=(da.from_array(p, chunks=(64, 50)), da.from_array(q, chunks=(64, 50))),
+                      pitch_mm=PITCH, overlap=0, coarse_factor=2, robust_iterations=0)
+    target = coarse_height(p, q, pitch_mm=PITCH, factor=2)
+    got = got.compute()
+    for r0 in range(0, 200, 64):
+        for c0 in range(0, 179, 50):
+            block = np.s_[r0:r0 + 64, c0:c0 + 50]
+            cells = np.s_[r0 // 2:-(-min(r0 + 64, 200) // 2), c0 // 2:-(-min(c0 + 50, 179) // 2)]
+            expected = pinned_window(p[block], q[block], target[cells], pitch_mm=PITCH, coarse_factor=2)
+            np.testing.assert_allclose(got[block], expected, atol=1e-3)

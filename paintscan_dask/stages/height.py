@@ -385,7 +385,7 @@ def height_dask(normal=None, *, pitch_mm: float, gradients=None, laser=None, ove
         _stage_blend, _with_blocks(tiles, computed), depth=axis_depths(p.chunks, blend), boundary="none",
         trim=False, chunks=p.chunks, dtype=np.float32, blend=blend, core_chunks=p.chunks,
         name="paintscan-height-blend-" + tokenize(tiles.name, blend))
-    coarse_depth = axis_depths(coarse_chunks, 1)
+    coarse_depth = axis_depths(coarse_chunks, 1 if depth else 0)  # without a halo each tile extends its own cells
     height = da.map_overlap(
         _stage_height, fine, target_da, depth=[{0: 0, 1: 0}, coarse_depth], boundary="none", trim=False,
         chunks=p.chunks, dtype=np.float32, align_arrays=False, coarse_factor=f, gain=gain,
