@@ -23,8 +23,10 @@ estimation", J. Opt. Soc. Am. A 21, 1125-1130 (adaptive, locally weighted traini
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from paintscan_dask.kernels.wiener import band_patterns, first_estimate_metric, quantised_level
@@ -45,7 +47,13 @@ LOCAL_KMEANS_ITERATIONS = 20
 
 _CHUNK = 8192  # pixels per chunk of local-wiener (its temporaries: ~1.3 kB per pixel)
 _MAX_LOG_WEIGHT = 60.0  # local-wiener: float32 weights stay below exp(60) ~ 1e26 (overflow at exp(88))
-_LOCAL_CACHE_ENTRIES = 8  # local-wiener indexes kept per prior (~16 MB each for the default prior)
+_LOCAL_CACHE_ENTRIES = 8  # local-wiener indexes kept per prior (~20 MB each for the default prior)
+_NEIGHBOUR_CELLS = 256
+"""Nearest other cells that each cell lists for the compiled search of a pixel's cell.
+
+A pixel whose cell the list cannot prove (its search ball reaches past the last listed cell)
+goes to the k-d tree: 0.3 % of the pixels of the 2048 px simulated painting (seed 4242)."""
+_DESCENT_CELLS = 16  # the compiled cell search moves to the nearest of a cell's first 16 neighbours while closer
 
 
 def _kmeans(points, n_centres, *, iterations=LOCAL_KMEANS_ITERATIONS, seed=0):
@@ -82,10 +90,13 @@ class _LocalIndex:
     L: np.ndarray  # (b, b): z = rho_b @ L, Euclidean distance in z = distance between first estimates
     centres: np.ndarray  # (K, b): cell centres in z
     tree: object  # cKDTree of the centres
+    neighbours: np.ndarray  # (K, k) int32: each cell and its nearest other cells, nearest first
+    neighbour_dist: np.ndarray  # (K, k): their distances from the cell's centre
     candidates: np.ndarray  # (K, m): indices of the prior samples nearest each centre, nearest first
     radius2: np.ndarray  # (K,): r^2, the squared distance of the LOCAL_NEIGHBOURS-th candidate
     width2: np.ndarray  # (K,): h^2, the squared median distance of the first LOCAL_NEIGHBOURS
     U: np.ndarray  # (K, b + 1, m) float32: log(1 + weight) of the candidates = [z, 1] @ U[c]
+    bias: np.ndarray  # (K, m) float32: log(1 + weight) = (z - centre) @ U[c, :b] + bias[c]
     fallback: np.ndarray  # (K, m) float32: the weights at the centre itself (never all 0)
     log_weight_bound: np.ndarray  # (K, 2): log(1 + weight) <= [0] + [1] * |z - centre|
     hs_centres: np.ndarray  # (K, b): the centres in rho (H s) units
@@ -151,11 +162,14 @@ def _local_index(prior: Prior, H, observed, noise_level) -> _LocalIndex:
     HC = Hb @ prior.correlation
     A_global = (1 - blend) * (HC @ Hb.T)
     mu = np.einsum("kb,kbc->kc", hs_centres, whiten)
+    tree = cKDTree(centres)
+    near_dist, near = tree.query(centres, k=min(len(centres), _NEIGHBOUR_CELLS + 1))
     entry = _LocalIndex(
-        L=L, centres=centres, tree=cKDTree(centres), candidates=cand.astype(np.int32), radius2=r2, width2=h2,
+        L=L, centres=centres, tree=tree, neighbours=near.reshape(len(centres), -1).astype(np.int32),
+        neighbour_dist=near_dist.reshape(len(centres), -1), candidates=cand.astype(np.int32), radius2=r2, width2=h2,
         U=(U - np.concatenate([np.zeros((len(U), b, m)), np.einsum("kb,kbm->km", centres, U[:, :b])[:, None]],
                               axis=1)).astype(np.float32),  # for [z, 1] rather than [z - centre, 1]
-        fallback=fallback.astype(np.float32),
+        bias=bias.astype(np.float32), fallback=fallback.astype(np.float32),
         log_weight_bound=np.stack([bias.max(axis=1), np.sqrt((Y ** 2).sum(axis=2)).max(axis=1) / h2], axis=1),
         hs_centres=hs_centres, whiten=whiten, mu_whitened=mu,
         A_whitened=whiten.transpose(0, 2, 1) @ A_global @ whiten + blend * mu[:, :, None] * mu[:, None, :],
@@ -198,15 +212,15 @@ def local_wiener(rho, H, prior: Prior, noise, *, level=None):
     """
     patterns, inverse = band_patterns(np.isfinite(rho))
     if len(patterns) == 1 and patterns[0].all():  # the common case: every band of every pixel
-        return _local_rows(rho, noise, _local_index(prior, H, patterns[0],
-                                                    np.median(noise, axis=0) if level is None else level))
-    out = np.full((len(rho), H.shape[1]), np.nan)
+        return _local_rows_compiled(rho, noise, _local_index(prior, H, patterns[0],
+                                                             np.median(noise, axis=0) if level is None else level))
+    out = np.full((len(rho), H.shape[1]), np.nan, np.float32)
     for p, observed in enumerate(patterns):
         if not observed.any():
             continue
         rows = np.flatnonzero(inverse == p)
         index = _local_index(prior, H, observed, np.median(noise[rows], axis=0) if level is None else level)
-        out[rows] = _local_rows(rho[np.ix_(rows, observed)], noise[np.ix_(rows, observed)], index)
+        out[rows] = _local_rows_compiled(rho[np.ix_(rows, observed)], noise[np.ix_(rows, observed)], index)
     return out
 
 
@@ -323,3 +337,266 @@ def _cholesky_solve(A, r):
     if bad.any():
         x[bad] = (np.linalg.pinv(A[bad], hermitian=True) @ r[bad][..., None])[..., 0]
     return x
+
+
+# ----------------------------------------------------------------------------- compiled kernel
+
+def _local_rows_compiled(r, noise, ix: _LocalIndex):
+    """``_local_rows`` compiled (numba), one pixel at a time: the same estimates to float32 rounding.
+
+    Per pixel only the candidates inside its ball (about half of them) enter the moments and the
+    estimate, and the b x b system is solved in float64 right away; the cell's whitened candidates
+    are set up once per run of pixels of one cell (pixels are taken in cell order). The nearest
+    cell comes from ``_nearest_cells``. Rows whose system is not numerically positive definite
+    go to ``_local_rows`` (its pseudo-inverse).
+    """
+    P, b = r.shape
+    z = r @ ix.L
+    cell, delta = _nearest_cells(z, ix)
+    order = np.argsort(cell.astype(np.int16 if len(ix.centres) < 2 ** 15 else np.int32), kind="stable")
+    out = np.empty((P, ix.samples.shape[1]), np.float32)
+    bad = _local_rows_kernel(r, noise, z, cell, delta, order, ix.centres, ix.U, ix.bias, ix.log_weight_bound,
+                             ix.fallback, ix.hs, ix.hs_centres, ix.whiten, ix.mu_whitened, ix.A_whitened,
+                             ix.HC_whitened, ix.candidates, ix.samples, ix.blend, _MAX_LOG_WEIGHT, out)
+    if bad.any():
+        out[bad] = _local_rows(r[bad], noise[bad], ix)
+    return out
+
+
+def _nearest_cells(z, ix: _LocalIndex):
+    """The cell (nearest centre) of each row of z (P, b) and the distance to its centre, as ``ix.tree.query``.
+
+    Rows are taken in order, each starting from the previous row's cell (neighbouring pixels share
+    cells); ``_nearest_listed`` proves the nearest from the cell's list of neighbours, the k-d tree
+    answers the rows it cannot.
+    """
+    cell = np.empty(len(z), np.intp)
+    delta = np.empty(len(z))
+    unresolved = _nearest_listed(z, ix.centres, ix.neighbours, ix.neighbour_dist, min(_DESCENT_CELLS,
+                                 ix.neighbours.shape[1]), cell, delta)
+    if unresolved.any():
+        delta[unresolved], cell[unresolved] = ix.tree.query(z[unresolved])
+    return cell, delta
+
+
+@numba.njit(nogil=True, cache=True)
+def _nearest_listed(z, centres, neighbours, neighbour_dist, descent, cell, delta):
+    """Nearest centre of each row of z, proved from the neighbour lists (compiled); True where unproved.
+
+    From a guess g at distance d from z, any centre nearer to z than d lies within 2 d of g
+    (triangle inequality), so scanning g's neighbours (sorted by distance) up to 2 d finds the
+    nearest. The guess is the previous row's cell, moved to the nearest of its first ``descent``
+    neighbours while that is nearer to z (fewer centres within 2 d).
+    """
+    P, b = z.shape
+    listed = neighbours.shape[1]
+    everything = listed == centres.shape[0]
+    unresolved = np.zeros(P, np.bool_)
+    g = 0
+    for p in range(P):
+        d2g = 0.0
+        for k in range(b):
+            d2g += (z[p, k] - centres[g, k]) ** 2
+        moved = True
+        while moved:
+            moved = False
+            best, best_d2 = g, d2g
+            for i in range(descent):
+                c = neighbours[g, i]
+                d2 = 0.0
+                for k in range(b):
+                    d2 += (z[p, k] - centres[c, k]) ** 2
+                if d2 < best_d2:
+                    best, best_d2 = c, d2
+            if best != g:
+                g, d2g, moved = best, best_d2, True
+        reach = 2.0 * math.sqrt(d2g) * (1 + 1e-9)
+        best, best_d2 = g, d2g
+        i = 0
+        while i < listed and neighbour_dist[g, i] <= reach:
+            c = neighbours[g, i]
+            d2 = 0.0
+            for k in range(b):
+                d2 += (z[p, k] - centres[c, k]) ** 2
+            if d2 < best_d2:
+                best, best_d2 = c, d2
+            i += 1
+        if i == listed and not everything:
+            unresolved[p] = True
+        cell[p] = best
+        delta[p] = math.sqrt(best_d2)
+        g = best
+    return unresolved
+
+
+@numba.njit(nogil=True, cache=True)
+def _expm1_positive(x, n, bits, out):
+    """out[:n] = exp(x[:n]) - 1 for 0 < x <= 700 in float64, in loops that vectorise.
+
+    exp(x) = 2^k p(x - k ln 2) with p the degree-12 Taylor polynomial (relative error 6e-15 on
+    |x - k ln 2| <= ln 2 / 2); below 0.01, the Taylor series of exp(x) - 1 itself (degree 5).
+    """
+    for q in range(n):
+        x_q = x[q]
+        k = math.floor(x_q * 1.4426950408889634 + 0.5)
+        bits[q] = (np.int64(k) + 1023) << 52
+        t = (x_q - k * 0.6931471803691238) - k * 1.9082149292705877e-10
+        out[q] = 1.0 + t * (1.0 + t * (1 / 2 + t * (1 / 6 + t * (1 / 24 + t * (1 / 120 + t * (1 / 720 + t * (
+            1 / 5040 + t * (1 / 40320 + t * (1 / 362880 + t * (1 / 3628800 + t * (1 / 39916800
+                                                                                      + t / 479001600)))))))))))
+    scale = bits[:n].view(np.float64)
+    for q in range(n):
+        x_q = x[q]
+        small = x_q * (1.0 + x_q * (1 / 2 + x_q * (1 / 6 + x_q * (1 / 24 + x_q / 120))))
+        out[q] = small if x_q < 0.01 else out[q] * scale[q] - 1.0
+
+
+@numba.njit(nogil=True, cache=True)
+def _local_rows_kernel(r, noise, z, cell, delta, order, centres, U, bias, bound, fallback, hs, hs_centres, whiten, mu, A_whitened,
+                       HC_whitened, candidates, samples, blend, max_log, out):
+    """The estimates of ``_local_rows`` for the rows ``order`` (sorted by cell) into out (compiled).
+
+    Per cell run: D_j = (H s_j - centre) T (float64), the products [D_j D_j^T (upper), D_j, 1]
+    and the candidates' samples (float32, as the BLAS products of ``_local_rows``). Per pixel:
+    log(1 + w_j) = (z - centre) U_c + bias_c (float32, about the centre), w_j = exp - 1 for the candidates inside the ball, the
+    moments sum_j w_j [...] (float32), the whitened system solved by Cholesky (float64), and
+    ``sum_j w_j (alpha + D_j . ys) s_j + y HC_whitened`` (float32). Returns the rows left unsolved.
+    """
+    P, b = r.shape
+    m = candidates.shape[1]
+    n_out = samples.shape[1]
+    n_tri = b * (b + 1) // 2
+    n_mom = n_tri + b + 1
+    width_mom = -(-n_mom // 8) * 8  # padded to whole float32 vectors
+    width_out = -(-n_out // 8) * 8
+    D = np.empty((m, b))
+    Q = np.zeros((m, width_mom), np.float32)
+    S = np.zeros((m + b, width_out))  # the candidates' samples, then the rows of HC_whitened
+    log_w = np.empty(m, np.float32)
+    inside = np.empty(m)
+    w = np.empty(m)
+    bits = np.empty(m, np.int64)
+    index = np.empty(m, np.int64)
+    mom = np.empty(width_mom, np.float32)
+    est = np.empty(width_out)
+    A = np.empty((b, b))
+    y = np.empty(b)
+    bad = np.zeros(P, np.bool_)
+    current = -1
+    for i in range(P):
+        p = order[i]
+        c = cell[p]
+        if c != current:
+            current = c
+            for j in range(m):
+                s = candidates[c, j]
+                for a in range(b):
+                    t = 0.0
+                    for k in range(b):
+                        t += (hs[s, k] - hs_centres[c, k]) * whiten[c, k, a]
+                    D[j, a] = t
+                q = 0
+                for a in range(b):
+                    for e in range(a, b):
+                        Q[j, q] = D[j, a] * D[j, e]
+                        q += 1
+                for a in range(b):
+                    Q[j, n_tri + a] = D[j, a]
+                Q[j, n_tri + b] = 1.0
+                for t in range(n_out):
+                    S[j, t] = samples[s, t]
+            for a in range(b):
+                for t in range(n_out):
+                    S[m + a, t] = HC_whitened[c, a, t]
+        for j in range(m):
+            log_w[j] = bias[c, j]
+        for k in range(b):
+            z_k = np.float32(z[p, k] - centres[c, k])
+            for j in range(m):
+                log_w[j] += z_k * U[c, k, j]
+        if bound[c, 0] + bound[c, 1] * delta[p] > max_log:  # as in _local_rows: no float32 overflow
+            shift = max(log_w.max() - np.float32(max_log), np.float32(0.0))
+            for j in range(m):
+                log_w[j] -= shift
+        n = 0
+        for j in range(m):  # the candidates inside the ball, without a branch
+            index[n] = j
+            inside[n] = log_w[j]
+            n += log_w[j] > 0
+        _expm1_positive(inside, n, bits, w)
+        if n == 0:  # no candidate in the ball: the centre's weights
+            for j in range(m):
+                if fallback[c, j] > 0:
+                    index[n] = j
+                    w[n] = fallback[c, j]
+                    n += 1
+        mom[:] = 0.0
+        for q in range(n):
+            w_q = np.float32(w[q])
+            j = index[q]
+            for t in range(width_mom):
+                mom[t] += w_q * Q[j, t]
+        sc = blend / np.float64(mom[n_tri + b])
+        # blend E_w[(mu + D)^T (mu + D)] + T^T (A_global + diag(noise)) T, in the whitened frame
+        q = 0
+        for a in range(b):
+            for e in range(a, b):
+                t = 0.0
+                for k in range(b):
+                    t += noise[p, k] * whiten[c, k, a] * whiten[c, k, e]
+                A[a, e] = (sc * (np.float64(mom[q]) + np.float64(mom[n_tri + a]) * mu[c, e]
+                                 + mu[c, a] * np.float64(mom[n_tri + e])) + A_whitened[c, a, e] + t)
+                A[e, a] = A[a, e]
+                q += 1
+        for a in range(b):
+            t = 0.0
+            for k in range(b):
+                t += r[p, k] * whiten[c, k, a]
+            y[a] = t
+        positive = True
+        for j in range(b):  # Cholesky A = L L^T in the lower triangle, then the two triangular solves
+            t = A[j, j]
+            for k in range(j):
+                t -= A[j, k] * A[j, k]
+            if not t > 0:
+                positive = False
+                break
+            t = math.sqrt(t)
+            A[j, j] = t
+            for e in range(j + 1, b):
+                u = A[e, j]
+                for k in range(j):
+                    u -= A[e, k] * A[j, k]
+                A[e, j] = u / t
+        if not positive:
+            bad[p] = True
+            continue
+        for j in range(b):
+            t = y[j]
+            for k in range(j):
+                t -= A[j, k] * y[k]
+            y[j] = t / A[j, j]
+        for j in range(b - 1, -1, -1):
+            t = y[j]
+            for k in range(j + 1, b):
+                t -= A[k, j] * y[k]
+            y[j] = t / A[j, j]
+        alpha = 0.0
+        for a in range(b):
+            alpha += y[a] * mu[c, a]
+        est[:] = 0.0
+        for q in range(n):
+            j = index[q]
+            t = alpha
+            for a in range(b):
+                t += y[a] * D[j, a]
+            a_q = sc * t * w[q]
+            for t in range(width_out):
+                est[t] += a_q * S[j, t]
+        for a in range(b):
+            y_a = y[a]
+            for t in range(width_out):
+                est[t] += y_a * S[m + a, t]
+        for t in range(n_out):
+            out[p, t] = est[t]
+    return bad

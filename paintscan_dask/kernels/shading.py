@@ -16,6 +16,7 @@ scanner", Eq. 2-6.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from paintscan_dask.errors import PaintscanError
@@ -296,12 +297,92 @@ def reflectance_kernel(aligned, valid, normal, light, H, *, incidence_deg=DEFAUL
     noise is moderated by its own residuals (``moderated_count``), without it every pixel has
     sigma^2. ``metric_noise``: see ``estimation.estimate_reflectance``.
     """
-    obs, use, rho, count = _shading_fit(aligned, valid, normal, light, incidence_deg, min_shading)
-    if noise_dof is not None:
-        count = moderated_count(count, *_residual_sums(obs, use, rho, count), noise, noise_dof)
-    rho = _bands(rho, aligned)
+    rho, count = combined_moderated(aligned, valid, normal, light, incidence_deg, noise=noise, noise_dof=noise_dof,
+                                    min_shading=min_shading)
     # rho keeps its dtype (float32 from a float32 cube): the estimators compute in float64 (local-wiener
     # partly in float32) either way, and a float32 rho gets its float32 result without a float64 copy
     s = estimate_reflectance(rho, H, method=method, prior=prior, noise=noise, count=count, metric_noise=metric_noise)
     return s.astype(REFLECTANCE_DTYPE, copy=False)
 
+
+def combined_moderated(aligned, valid, normal, light, incidence_deg=DEFAULT_INCIDENCE_DEG, *, noise, noise_dof=None,
+                       min_shading=MIN_SHADING):
+    """The band values and counts that ``reflectance_kernel`` estimates from, in one compiled pass (kernel).
+
+    ``combine_observations``'s rho (L*3, y, x) and, with ``noise_dof``, ``moderated_count`` of its
+    count from the residuals of the same fit (float64, (L, y, x)); without it the count itself.
+    Equal to the NumPy functions up to the rounding of their sums (the fit's sums run in another
+    order), measured by ``tests/test_reflectance.py``.
+    """
+    aligned, valid = _check_stack(aligned, valid, normal, light)
+    out_dtype = np.promote_types(float_dtype(aligned), np.float32)
+    cube = aligned.astype(np.promote_types(aligned.dtype, np.float32) if aligned.dtype.kind == "f" else np.float64,
+                          copy=False)
+    d, lamps, _, y, x = cube.shape
+    light = np.ascontiguousarray(light, dtype=np.float64)
+    cos_i = np.cos(np.deg2rad(np.broadcast_to(np.asarray(incidence_deg, dtype=np.float64), (lamps,))))
+    if normal is None:
+        normal = np.zeros((3, y, x))
+        normal[2] = 1.0
+    sigma2 = np.broadcast_to(np.asarray(noise, dtype=np.float64), (lamps * 3,)).reshape(lamps, 3)
+    moderate = noise_dof is not None
+    d0 = (np.broadcast_to(np.asarray(noise_dof, dtype=np.float64), (lamps * 3,)).reshape(lamps, 3) if moderate
+          else np.full((lamps, 3), np.inf))
+    rho = np.empty((lamps * 3, y, x), out_dtype)
+    count = np.empty((lamps, y, x))
+    _combine_kernel(np.ascontiguousarray(cube), np.ascontiguousarray(valid), np.asarray(normal, dtype=np.float64),
+                    light, cos_i, float(min_shading), np.ascontiguousarray(sigma2), np.ascontiguousarray(d0),
+                    moderate, rho, count)
+    return rho, count
+
+
+@numba.njit(nogil=True, cache=True)
+def _combine_kernel(cube, valid, normal, light, cos_i, min_shading, sigma2, d0, moderate, rho, count):
+    """``_shading_fit``, ``_residual_sums`` and ``moderated_count`` per image row (compiled), into rho and count."""
+    n_dir, lamps, _, rows, cols = cube.shape
+    num = np.empty((3, cols))
+    sumsq = np.empty((3, cols))
+    den = np.empty(cols)
+    used = np.empty(cols)
+    for yy in range(rows):
+        for lamp in range(lamps):
+            num[:] = 0.0
+            sumsq[:] = 0.0
+            den[:] = 0.0
+            used[:] = 0.0
+            for j in range(n_dir):
+                l0, l1, l2 = light[j, lamp, 0], light[j, lamp, 1], light[j, lamp, 2]
+                for xx in range(cols):
+                    a = (l0 * normal[0, yy, xx] + l1 * normal[1, yy, xx] + l2 * normal[2, yy, xx]) / cos_i[lamp]
+                    o0 = np.float64(cube[j, lamp, 0, yy, xx])
+                    o1 = np.float64(cube[j, lamp, 1, yy, xx])
+                    o2 = np.float64(cube[j, lamp, 2, yy, xx])
+                    if (valid[j, lamp, yy, xx] and a >= min_shading and np.isfinite(o0) and np.isfinite(o1)
+                            and np.isfinite(o2)):
+                        num[0, xx] += a * o0
+                        num[1, xx] += a * o1
+                        num[2, xx] += a * o2
+                        sumsq[0, xx] += o0 * o0
+                        sumsq[1, xx] += o1 * o1
+                        sumsq[2, xx] += o2 * o2
+                        den[xx] += a * a
+                        used[xx] += 1.0
+            for xx in range(cols):
+                dd = den[xx]
+                dof = max(used[xx] - 1.0, 0.0)
+                ratio = 0.0
+                for ch in range(3):
+                    if dd > 0:
+                        value = num[ch, xx] / dd
+                        ss = max(sumsq[ch, xx] - value * value * dd, 0.0)
+                    else:
+                        value = np.nan
+                        ss = 0.0
+                    rho[lamp * 3 + ch, yy, xx] = value
+                    s2, prior_dof = sigma2[lamp, ch], d0[lamp, ch]
+                    if np.isinf(prior_dof) or dof == 0:
+                        variance = s2
+                    else:
+                        variance = (prior_dof * s2 + ss) / (prior_dof + dof)
+                    ratio += s2 / variance if variance > 0 else 1.0
+                count[lamp, yy, xx] = dd * ratio / 3.0 if moderate else dd
