@@ -429,29 +429,31 @@ def _nearest_listed(z, centres, neighbours, neighbour_dist, descent, cell, delta
     return unresolved
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, fastmath={"contract"})
 def _expm1_positive(x, n, bits, out):
-    """out[:n] = exp(x[:n]) - 1 for 0 < x <= 700 in float64, in loops that vectorise.
+    """out[:n] = exp(x[:n]) - 1 in float32 for 0 < x <= 88, in loops that vectorise (compiled).
 
-    exp(x) = 2^k p(x - k ln 2) with p the degree-12 Taylor polynomial (relative error 6e-15 on
-    |x - k ln 2| <= ln 2 / 2); below 0.01, the Taylor series of exp(x) - 1 itself (degree 5).
+    Below 0.35 the degree-8 Taylor series of exp(x) - 1 (truncation 2e-10 relative); above,
+    exp(x) = 2^k p(x - k ln 2) with p the degree-7 Taylor polynomial of exp (5e-9 on
+    |x - k ln 2| <= ln 2 / 2), so that the result is within a few float32 roundings of expm1.
     """
     for q in range(n):
         x_q = x[q]
-        k = math.floor(x_q * 1.4426950408889634 + 0.5)
-        bits[q] = (np.int64(k) + 1023) << 52
-        t = (x_q - k * 0.6931471803691238) - k * 1.9082149292705877e-10
-        out[q] = 1.0 + t * (1.0 + t * (1 / 2 + t * (1 / 6 + t * (1 / 24 + t * (1 / 120 + t * (1 / 720 + t * (
-            1 / 5040 + t * (1 / 40320 + t * (1 / 362880 + t * (1 / 3628800 + t * (1 / 39916800
-                                                                                      + t / 479001600)))))))))))
-    scale = bits[:n].view(np.float64)
+        k = np.floor(x_q * np.float32(1.442695) + np.float32(0.5))
+        bits[q] = (np.int32(k) + 127) << 23
+        t = (x_q - k * np.float32(0.693359375)) + k * np.float32(2.12194440e-4)
+        out[q] = np.float32(1) + t * (np.float32(1) + t * (np.float32(1 / 2) + t * (np.float32(1 / 6) + t * (
+            np.float32(1 / 24) + t * (np.float32(1 / 120) + t * (np.float32(1 / 720) + t * np.float32(1 / 5040)))))))
+    scale = bits[:n].view(np.float32)
     for q in range(n):
         x_q = x[q]
-        small = x_q * (1.0 + x_q * (1 / 2 + x_q * (1 / 6 + x_q * (1 / 24 + x_q / 120))))
-        out[q] = small if x_q < 0.01 else out[q] * scale[q] - 1.0
+        small = x_q * (np.float32(1) + x_q * (np.float32(1 / 2) + x_q * (np.float32(1 / 6) + x_q * (
+            np.float32(1 / 24) + x_q * (np.float32(1 / 120) + x_q * (np.float32(1 / 720) + x_q * (
+                np.float32(1 / 5040) + x_q * np.float32(1 / 40320))))))))
+        out[q] = small if x_q < np.float32(0.35) else out[q] * scale[q] - np.float32(1)
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, fastmath={"contract"})
 def _local_rows_kernel(r, noise, z, cell, delta, order, centres, U, bias, bound, fallback, hs, hs_centres, whiten, mu, A_whitened,
                        HC_whitened, candidates, samples, blend, max_log, out):
     """The estimates of ``_local_rows`` for the rows ``order`` (sorted by cell) into out (compiled).
@@ -471,14 +473,15 @@ def _local_rows_kernel(r, noise, z, cell, delta, order, centres, U, bias, bound,
     width_out = -(-n_out // 8) * 8
     D = np.empty((m, b))
     Q = np.zeros((m, width_mom), np.float32)
-    S = np.zeros((m + b, width_out))  # the candidates' samples, then the rows of HC_whitened
+    S = np.zeros((m + b, width_out), np.float32)  # the candidates' samples, then the rows of HC_whitened
     log_w = np.empty(m, np.float32)
-    inside = np.empty(m)
-    w = np.empty(m)
-    bits = np.empty(m, np.int64)
-    index = np.empty(m, np.int64)
+    inside = np.empty(m, np.float32)
+    w = np.empty(m + 3, np.float32)
+    bits = np.empty(m, np.int32)
+    index = np.empty(m + 3, np.int64)
+    coef = np.empty(m + 3, np.float32)
     mom = np.empty(width_mom, np.float32)
-    est = np.empty(width_out)
+    est = np.empty(width_out, np.float32)
     A = np.empty((b, b))
     y = np.empty(b)
     bad = np.zeros(P, np.bool_)
@@ -530,12 +533,15 @@ def _local_rows_kernel(r, noise, z, cell, delta, order, centres, U, bias, bound,
                     index[n] = j
                     w[n] = fallback[c, j]
                     n += 1
+        for q in range(n, -(-n // 4) * 4):  # whole groups of 4 candidates (the padding weighs 0)
+            index[q] = index[0]
+            w[q] = 0.0
         mom[:] = 0.0
-        for q in range(n):
-            w_q = np.float32(w[q])
-            j = index[q]
+        for q in range(0, n, 4):
+            j0, j1, j2, j3 = index[q], index[q + 1], index[q + 2], index[q + 3]
+            w0, w1, w2, w3 = w[q], w[q + 1], w[q + 2], w[q + 3]
             for t in range(width_mom):
-                mom[t] += w_q * Q[j, t]
+                mom[t] += w0 * Q[j0, t] + w1 * Q[j1, t] + w2 * Q[j2, t] + w3 * Q[j3, t]
         sc = blend / np.float64(mom[n_tri + b])
         # blend E_w[(mu + D)^T (mu + D)] + T^T (A_global + diag(noise)) T, in the whitened frame
         q = 0
@@ -584,17 +590,22 @@ def _local_rows_kernel(r, noise, z, cell, delta, order, centres, U, bias, bound,
         alpha = 0.0
         for a in range(b):
             alpha += y[a] * mu[c, a]
-        est[:] = 0.0
         for q in range(n):
             j = index[q]
             t = alpha
             for a in range(b):
                 t += y[a] * D[j, a]
-            a_q = sc * t * w[q]
+            coef[q] = sc * t * w[q]
+        for q in range(n, -(-n // 4) * 4):
+            coef[q] = 0.0
+        est[:] = 0.0
+        for q in range(0, n, 4):
+            j0, j1, j2, j3 = index[q], index[q + 1], index[q + 2], index[q + 3]
+            a0, a1, a2, a3 = coef[q], coef[q + 1], coef[q + 2], coef[q + 3]
             for t in range(width_out):
-                est[t] += a_q * S[j, t]
+                est[t] += a0 * S[j0, t] + a1 * S[j1, t] + a2 * S[j2, t] + a3 * S[j3, t]
         for a in range(b):
-            y_a = y[a]
+            y_a = np.float32(y[a])
             for t in range(width_out):
                 est[t] += y_a * S[m + a, t]
         for t in range(n_out):
