@@ -1,6 +1,6 @@
 """What each stage's kernel costs per pixel, on one block of a finished archive (run by hand).
 
-    python benchmarks/kernel_costs.py ARCHIVE [--repeats 3] [--checkouts OLD NEW]
+    python benchmarks/kernel_costs.py ARCHIVE [--repeats 3] [--checkouts OLD NEW] [--kernels NAME ...]
 
 Times each per-block kernel of the default workflow on the central 512 x 512 px block of the
 painting, on one core (BLAS limited to one thread), and prints seconds per block and core-us per
@@ -17,7 +17,8 @@ fit, not a per-block kernel: its time is the ``register`` entry of the archive's
 
 ``--checkouts OLD NEW`` runs the measurement once per checkout (``PYTHONPATH`` set to each),
 alternating ``--repeats`` times, and prints the medians side by side with their ratio: the
-machine is shared, so only figures measured together compare.
+machine is shared, so only figures measured together compare. ``--kernels`` times only the
+kernels named.
 """
 
 from __future__ import annotations
@@ -37,8 +38,8 @@ WINDOW = 768
 KERNELS = ("warp", "select", "normals", "reflectance", "height")
 
 
-def measure(archive: str) -> dict:
-    """Seconds of each kernel on the central block, once."""
+def measure(archive: str, names=KERNELS) -> dict:
+    """Seconds of each kernel of ``names`` on the central block, once."""
     import zarr
 
     from paintscan_dask.kernels import photometric_stereo as normals, selection as select
@@ -87,7 +88,7 @@ def measure(archive: str) -> dict:
     }
     kernels["reflectance"]()  # builds the prior's local-Wiener index once (cached per process)
     seconds = {}
-    for name in KERNELS:
+    for name in names:
         start = time.perf_counter()
         kernels[name]()
         seconds[name] = time.perf_counter() - start
@@ -101,8 +102,8 @@ def one_core_env(pythonpath: str | None = None) -> dict:
     return env
 
 
-def run_once(archive: str, pythonpath: str | None) -> dict:
-    out = subprocess.run([sys.executable, __file__, archive, "--once"], env=one_core_env(pythonpath),
+def run_once(archive: str, pythonpath: str | None, names=KERNELS) -> dict:
+    out = subprocess.run([sys.executable, __file__, archive, "--once", "--kernels", *names], env=one_core_env(pythonpath),
                          capture_output=True, text=True, check=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
@@ -116,21 +117,23 @@ def main(argv=None):
     ap.add_argument("archive")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--checkouts", nargs=2, metavar=("OLD", "NEW"), help="two source trees to compare")
+    ap.add_argument("--kernels", nargs="+", choices=KERNELS, default=list(KERNELS), help="the kernels to time")
     ap.add_argument("--once", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    names = tuple(args.kernels)
     if args.once:
-        print(json.dumps(measure(args.archive)))
+        print(json.dumps(measure(args.archive, names)))
         return
     trees = args.checkouts or [None]
     runs = {tree: [] for tree in trees}
     for _ in range(args.repeats):
         for tree in trees:
-            runs[tree].append(run_once(args.archive, tree))
-    medians = {tree: {k: statistics.median(r[k] for r in runs[tree]) for k in KERNELS} for tree in trees}
+            runs[tree].append(run_once(args.archive, tree, names))
+    medians = {tree: {k: statistics.median(r[k] for r in runs[tree]) for k in names} for tree in trees}
     print(f"medians of {args.repeats}, one {BLOCK} px block, one core; core-us per pixel of painting")
     header = "kernel".ljust(12) + "".join(f"{'s':>9}{'us/px':>9}" for _ in trees)
     print(header + ("      new/old" if len(trees) == 2 else ""))
-    for name in (*KERNELS, "total"):
+    for name in (*names, "total"):
         row = [sum(m.values()) if name == "total" else m[name] for m in medians.values()]
         line = name.ljust(12) + "".join(f"{s:9.3f}{per_pixel_us(s):9.2f}" for s in row)
         print(line + (f"{row[1] / row[0]:13.2f}" if len(row) == 2 else ""))

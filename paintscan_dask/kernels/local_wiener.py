@@ -52,7 +52,7 @@ _NEIGHBOUR_CELLS = 256
 """Nearest other cells that each cell lists for the compiled search of a pixel's cell.
 
 A pixel whose cell the list cannot prove (its search ball reaches past the last listed cell)
-goes to the k-d tree: 0.3 % of the pixels of the 2048 px simulated painting (seed 4242)."""
+goes to the k-d tree: 5.1 % of the central 512 px block of the 2048 px simulated painting (seed 4242)."""
 _DESCENT_CELLS = 16  # the compiled cell search moves to the nearest of a cell's first 16 neighbours while closer
 
 
