@@ -18,7 +18,8 @@ fit, not a per-block kernel: its time is the ``register`` entry of the archive's
 ``--checkouts OLD NEW`` runs the measurement once per checkout (``PYTHONPATH`` set to each),
 alternating ``--repeats`` times, and prints the medians side by side with their ratio: the
 machine is shared, so only figures measured together compare. ``--kernels`` times only the
-kernels named.
+kernels named; ``--clock cpu`` takes the process's CPU time rather than the wall clock (on a
+machine with more runnable threads than cores the wall clock counts the others' turns).
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ WINDOW = 768
 KERNELS = ("warp", "select", "normals", "reflectance", "height")
 
 
-def measure(archive: str, names=KERNELS) -> dict:
+def measure(archive: str, names=KERNELS, clock=time.perf_counter) -> dict:
     """Seconds of each kernel of ``names`` on the central block, once."""
     import zarr
 
@@ -89,9 +90,9 @@ def measure(archive: str, names=KERNELS) -> dict:
     kernels["reflectance"]()  # builds the prior's local-Wiener index once (cached per process)
     seconds = {}
     for name in names:
-        start = time.perf_counter()
+        start = clock()
         kernels[name]()
-        seconds[name] = time.perf_counter() - start
+        seconds[name] = clock() - start
     return seconds
 
 
@@ -102,8 +103,9 @@ def one_core_env(pythonpath: str | None = None) -> dict:
     return env
 
 
-def run_once(archive: str, pythonpath: str | None, names=KERNELS) -> dict:
-    out = subprocess.run([sys.executable, __file__, archive, "--once", "--kernels", *names], env=one_core_env(pythonpath),
+def run_once(archive: str, pythonpath: str | None, names=KERNELS, clock="wall") -> dict:
+    out = subprocess.run([sys.executable, __file__, archive, "--once", "--kernels", *names, "--clock", clock],
+                         env=one_core_env(pythonpath),
                          capture_output=True, text=True, check=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
@@ -118,19 +120,20 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--checkouts", nargs=2, metavar=("OLD", "NEW"), help="two source trees to compare")
     ap.add_argument("--kernels", nargs="+", choices=KERNELS, default=list(KERNELS), help="the kernels to time")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall", help="wall clock or the process's CPU time")
     ap.add_argument("--once", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     names = tuple(args.kernels)
     if args.once:
-        print(json.dumps(measure(args.archive, names)))
+        print(json.dumps(measure(args.archive, names, time.perf_counter if args.clock == "wall" else time.process_time)))
         return
     trees = args.checkouts or [None]
     runs = {tree: [] for tree in trees}
     for _ in range(args.repeats):
         for tree in trees:
-            runs[tree].append(run_once(args.archive, tree, names))
+            runs[tree].append(run_once(args.archive, tree, names, args.clock))
     medians = {tree: {k: statistics.median(r[k] for r in runs[tree]) for k in names} for tree in trees}
-    print(f"medians of {args.repeats}, one {BLOCK} px block, one core; core-us per pixel of painting")
+    print(f"medians of {args.repeats}, one {BLOCK} px block, one core, {args.clock} clock; core-us per pixel of painting")
     header = "kernel".ljust(12) + "".join(f"{'s':>9}{'us/px':>9}" for _ in trees)
     print(header + ("      new/old" if len(trees) == 2 else ""))
     for name in (*names, "total"):

@@ -533,3 +533,81 @@ def test_dask_layer_shares_local_wiener_cells_between_tiles(H, small_prior):
     patterns = {k[2] for k in prior._cache if k[0] == "local"}
     assert len(patterns) == 2  # all six bands, and the white lamp's alone (pixel 0, 0)
     assert sum(1 for k in prior._cache if k[0] == "local") == 2
+
+
+# ------------------------------------------------------------------ compiled kernels against their NumPy references
+
+def _odd_rows(H, rows=37, cols=23, seed=11):
+    """rho (P, 6) and per-pixel noise of an odd, non-square patch of KM mixtures, some far from the prior."""
+    rng = np.random.default_rng(seed)
+    cc = reflectance_set("colorchecker")
+    truth = km_mix(*cc[rng.integers(0, 24, (2, rows * cols))], rng.uniform(0, 1, (rows * cols, 1)))
+    sigma2 = (0.003 * 0.9 * H.sum(axis=1)) ** 2 / rng.integers(1, 9, (rows * cols, 1))
+    rho = truth @ H.T + np.sqrt(sigma2) * rng.standard_normal((rows * cols, 6))
+    rho[::97] *= rng.uniform(0.2, 3.0, (len(rho[::97]), 6))  # off the paints' manifold
+    return rho, sigma2
+
+
+@pytest.mark.parametrize("observed", [slice(None), slice(0, 3), slice(3, 6)])
+def test_compiled_local_rows_equal_the_numpy_ones_to_float32_rounding(H, observed):
+    prior = default_prior()
+    rho, sigma2 = _odd_rows(H)
+    mask = np.zeros(6, bool)
+    mask[observed] = True
+    ix = local._local_index(prior, H, mask, np.median(sigma2, axis=0))
+    rho, sigma2 = rho[:, observed], sigma2[:, observed]
+    fast = local._local_rows_compiled(rho, sigma2, ix)
+    reference = local._local_rows(rho, sigma2, ix)
+    assert fast.dtype == np.float32 and fast.shape == reference.shape
+    diff = np.abs(fast - reference).max(axis=1)
+    # both round in float32 (weights, moments, estimates): measured 1.5e-5 at worst here, 3.1e-5 over the
+    # 512 x 512 block of the 2048 px run (99.9 % of its pixels within 1.4e-6)
+    assert diff.max() < 5e-5 and np.quantile(diff, 0.99) < 2e-6
+
+
+def test_compiled_local_rows_hand_singular_systems_to_the_pseudo_inverse(H):
+    prior = Prior(np.vstack([np.full(N_WL, 0.5), np.linspace(0.2, 0.8, N_WL)]), name="rank two")
+    rho = np.array([[0.5, 0.5, 0.5, 0.5, 0.5, 0.5]]) * H.sum(axis=1)
+    noise = np.zeros_like(rho)
+    ix = local._local_index(prior, H, np.ones(6, bool), np.full(6, 1e-8))
+    fast = local._local_rows_compiled(rho, noise, ix)
+    assert np.isfinite(fast).all()
+    np.testing.assert_array_equal(fast, local._local_rows(rho, noise, ix))
+
+
+def test_nearest_cells_equal_the_kd_tree(H):
+    prior = default_prior()
+    rho, sigma2 = _odd_rows(H, seed=12)
+    ix = local._local_index(prior, H, np.ones(6, bool), np.median(sigma2, axis=0))
+    z = np.vstack([rho, 40 * rho[:5], -rho[:5]]) @ ix.L  # the last ten beyond every cell's neighbour list
+    cell, delta = local._nearest_cells(z, ix)
+    tree_delta, tree_cell = ix.tree.query(z)
+    np.testing.assert_array_equal(cell, tree_cell)
+    np.testing.assert_allclose(delta, tree_delta, rtol=1e-12)
+
+
+def test_compiled_expm1_within_float32_rounding():
+    x = np.concatenate([np.geomspace(1e-30, 0.35, 500), np.linspace(0.35, 88.0, 5000)]).astype(np.float32)
+    out = np.empty(len(x), np.float32)
+    local._expm1_positive(x, len(x), np.empty(len(x), np.int32), out)
+    exact = np.expm1(x.astype(np.float64))
+    assert np.abs(out / exact - 1).max() < 5e-7  # 4 float32 roundings
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
+@pytest.mark.parametrize("moderate", [True, False])
+def test_compiled_combine_equals_the_numpy_fit(H, dtype, moderate):
+    _, aligned, valid, normal, light = scene(H, rows=13, cols=11)
+    aligned = aligned.astype(dtype)
+    noise = shading.noise_variance(aligned, valid, normal, light, 45.0)
+    dof = shading.prior_dof_of(*shading.residual_variances(aligned, valid, normal, light, 45.0)) if moderate else None
+    for n in (normal, None):
+        rho, count = shading.combined_moderated(aligned, valid, n, light, 45.0, noise=noise, noise_dof=dof)
+        expected_rho, raw = shading.combine_observations(aligned, valid, n, light, 45.0)
+        obs, use, fit, den = shading._shading_fit(aligned, valid, n, light, 45.0, shading.MIN_SHADING)
+        expected = shading.moderated_count(den, *shading._residual_sums(obs, use, fit, den), noise, dof) if moderate \
+            else den
+        assert rho.dtype == expected_rho.dtype
+        np.testing.assert_allclose(rho, expected_rho, rtol=1e-6)  # float32 rounding of sums in another order
+        np.testing.assert_array_equal(np.isnan(rho), np.isnan(expected_rho))
+        np.testing.assert_allclose(count, expected, rtol=1e-12)

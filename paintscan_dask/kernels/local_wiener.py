@@ -357,7 +357,7 @@ def _local_rows_compiled(r, noise, ix: _LocalIndex):
     out = np.empty((P, ix.samples.shape[1]), np.float32)
     bad = _local_rows_kernel(r, noise, z, cell, delta, order, ix.centres, ix.U, ix.bias, ix.log_weight_bound,
                              ix.fallback, ix.hs, ix.hs_centres, ix.whiten, ix.mu_whitened, ix.A_whitened,
-                             ix.HC_whitened, ix.candidates, ix.samples, ix.blend, _MAX_LOG_WEIGHT, out)
+                             ix.noise_whiten, ix.HC_whitened, ix.candidates, ix.samples, ix.blend, _MAX_LOG_WEIGHT, out)
     if bad.any():
         out[bad] = _local_rows(r[bad], noise[bad], ix)
     return out
@@ -455,7 +455,7 @@ def _expm1_positive(x, n, bits, out):
 
 @numba.njit(nogil=True, cache=True, fastmath={"contract"})
 def _local_rows_kernel(r, noise, z, cell, delta, order, centres, U, bias, bound, fallback, hs, hs_centres, whiten, mu, A_whitened,
-                       HC_whitened, candidates, samples, blend, max_log, out):
+                       noise_whiten, HC_whitened, candidates, samples, blend, max_log, out):
     """The estimates of ``_local_rows`` for the rows ``order`` (sorted by cell) into out (compiled).
 
     Per cell run: D_j = (H s_j - centre) T (float64), the products [D_j D_j^T (upper), D_j, 1]
@@ -483,6 +483,7 @@ def _local_rows_kernel(r, noise, z, cell, delta, order, centres, U, bias, bound,
     mom = np.empty(width_mom, np.float32)
     est = np.empty(width_out, np.float32)
     A = np.empty((b, b))
+    A_noise = np.empty(b * b)
     y = np.empty(b)
     bad = np.zeros(P, np.bool_)
     current = -1
@@ -544,14 +545,17 @@ def _local_rows_kernel(r, noise, z, cell, delta, order, centres, U, bias, bound,
                 mom[t] += w0 * Q[j0, t] + w1 * Q[j1, t] + w2 * Q[j2, t] + w3 * Q[j3, t]
         sc = blend / np.float64(mom[n_tri + b])
         # blend E_w[(mu + D)^T (mu + D)] + T^T (A_global + diag(noise)) T, in the whitened frame
+        for e in range(b * b):
+            A_noise[e] = 0.0
+        for k in range(b):
+            noise_k = noise[p, k]
+            for e in range(b * b):
+                A_noise[e] += noise_k * noise_whiten[c, k, e]
         q = 0
         for a in range(b):
             for e in range(a, b):
-                t = 0.0
-                for k in range(b):
-                    t += noise[p, k] * whiten[c, k, a] * whiten[c, k, e]
                 A[a, e] = (sc * (np.float64(mom[q]) + np.float64(mom[n_tri + a]) * mu[c, e]
-                                 + mu[c, a] * np.float64(mom[n_tri + e])) + A_whitened[c, a, e] + t)
+                                 + mu[c, a] * np.float64(mom[n_tri + e])) + A_whitened[c, a, e] + A_noise[a * b + e])
                 A[e, a] = A[a, e]
                 q += 1
         for a in range(b):
