@@ -330,10 +330,7 @@ def test_chunked_equals_unchunked_and_dims(H, small_prior, method):
     assert lazy.dtype == np.float32 and lazy.shape == (N_WL, 13, 11)
     assert lazy.chunks == ((N_WL,), (5, 8), (4, 4, 3))
     out = lazy.compute(scheduler="threads")
-    if method == "local-wiener-bounded":  # BLAS rounds a row by its place in the block
-        assert_equal_to_rounding(out, whole)
-    else:
-        np.testing.assert_array_equal(out, whole)
+    np.testing.assert_array_equal(out, whole)
     assert np.all(np.isnan(out[:, 1, 1])) and np.isfinite(out[:, 0, 0]).all()
     err = np.sqrt(np.mean((out - truth) ** 2, axis=0))
     assert np.nanmean(err) < 0.06
@@ -496,20 +493,32 @@ def test_local_wiener_matches_its_definition_written_out(H):
     np.testing.assert_allclose(fast, _local_reference(rho, H, prior, sigma2), atol=2e-5)
 
 
-def test_local_wiener_is_per_pixel_whatever_the_batch(H, small_prior, monkeypatch):
-    """Row order and the other rows (other cells, other chunks) change a pixel's estimate by float32 rounding
-    only (BLAS rounds a row by its place in the block), far below the estimation error (~0.01)."""
+def test_local_wiener_is_per_pixel_whatever_the_batch(H, small_prior):
+    """Row order and the other rows (other cells) leave a pixel's estimate unchanged: the compiled kernel
+    takes one pixel at a time and its cell search is exact."""
     rng = np.random.default_rng(8)
     truth = km_mix(*reflectance_set("nist-cqs")[rng.integers(0, 15, (2, 3000))], rng.uniform(0, 1, (3000, 1)))
     rho = truth @ H.T
     noise = np.full_like(rho, 1e-4)
     whole = local.local_wiener(rho, H, small_prior, noise)
     perm = rng.permutation(len(rho))
-    assert_equal_to_rounding(local.local_wiener(rho[perm], H, small_prior, noise), whole[perm])
+    np.testing.assert_array_equal(local.local_wiener(rho[perm], H, small_prior, noise), whole[perm])
     for rows in (slice(0, 7), slice(5, 6)):  # a few pixels, one pixel
-        assert_equal_to_rounding(local.local_wiener(rho[rows], H, small_prior, noise[rows]), whole[rows])
+        np.testing.assert_array_equal(local.local_wiener(rho[rows], H, small_prior, noise[rows]), whole[rows])
+
+
+def test_numpy_local_rows_change_by_float32_rounding_with_the_batch(H, small_prior, monkeypatch):
+    """The NumPy reference: BLAS rounds a row by its place in the block, far below the estimation error (~0.01)."""
+    rng = np.random.default_rng(8)
+    truth = km_mix(*reflectance_set("nist-cqs")[rng.integers(0, 15, (2, 3000))], rng.uniform(0, 1, (3000, 1)))
+    rho = truth @ H.T
+    noise = np.full_like(rho, 1e-4)
+    ix = local._local_index(small_prior, H, np.ones(6, bool), np.median(noise, axis=0))
+    whole = local._local_rows(rho, noise, ix)
+    perm = rng.permutation(len(rho))
+    assert_equal_to_rounding(local._local_rows(rho[perm], noise, ix), whole[perm])
     monkeypatch.setattr(local, "_CHUNK", 256)  # cells split across chunks
-    assert_equal_to_rounding(local.local_wiener(rho, H, small_prior, noise), whole)
+    assert_equal_to_rounding(local._local_rows(rho, noise, ix), whole)
 
 
 def test_local_wiener_far_from_the_prior_stays_finite(H):

@@ -7,9 +7,11 @@ A pixel with first estimate z takes the cell c whose centre is nearest and weigh
 candidates j by ``max(exp((r^2 + |z - c|^2 - |z - z_j|^2) / (2 h^2)) - 1, 0)``: a Gaussian
 centred on the pixel, shifted to 0 on a ball of radius ``sqrt(r^2 + |z - c|^2)`` around it. Its
 prior second moment is ``LOCAL_BLEND`` of that weighted moment plus the rest of the global C.
-The weights, moments and estimates of a cell's pixels are three matrix products (float32, made
-safe by whitening each cell's moments); the b x b systems are solved in batches. ~3.3 us per
-pixel on one core (docs/performance.md).
+A compiled kernel (numba, ``_local_rows_compiled``) takes one pixel at a time: its cell by an
+exact search from its neighbour's cell, its weights, moments (about the cell's centre, whitened
+by the cell's spread, in float32) and estimate over the candidates inside its ball only, and its
+b x b system by Cholesky in float64. ``_local_rows``, three float32 matrix products per cell in
+NumPy, is its reference (the same estimates to float32 rounding).
 
 The constants were chosen on development splits of the default prior's own sets (docs/method.md,
 "reflectance"). A pixel far from every prior sample (the ColorChecker's white, 1.3 ball radii
