@@ -8,6 +8,7 @@ import pytest
 
 from paintscan_dask.kernels import estimation, shading
 from paintscan_dask.kernels import local_wiener as local
+from paintscan_dask.kernels._local_wiener_compiled import _expm1_positive
 from paintscan_dask.stages import reflectance as stage
 from paintscan_dask.evaluation import spectro
 from paintscan_dask.model.colour import delta_e2000, rmse
@@ -598,7 +599,7 @@ def test_nearest_cells_equal_the_kd_tree(H):
 def test_compiled_expm1_within_float32_rounding():
     x = np.concatenate([np.geomspace(1e-30, 0.35, 500), np.linspace(0.35, 88.0, 5000)]).astype(np.float32)
     out = np.empty(len(x), np.float32)
-    local._expm1_positive(x, len(x), np.empty(len(x), np.int32), out)
+    _expm1_positive(x, len(x), np.empty(len(x), np.int32), out)
     exact = np.expm1(x.astype(np.float64))
     assert np.abs(out / exact - 1).max() < 5e-7  # 4 float32 roundings
 
@@ -611,7 +612,7 @@ def test_compiled_combine_equals_the_numpy_fit(H, dtype, moderate):
     noise = shading.noise_variance(aligned, valid, normal, light, 45.0)
     dof = shading.prior_dof_of(*shading.residual_variances(aligned, valid, normal, light, 45.0)) if moderate else None
     for n in (normal, None):
-        rho, count = shading.combined_moderated(aligned, valid, n, light, 45.0, noise=noise, noise_dof=dof)
+        rho, count = shading._combined_moderated(aligned, valid, n, light, 45.0, noise=noise, noise_dof=dof)
         expected_rho, raw = shading.combine_observations(aligned, valid, n, light, 45.0)
         obs, use, fit, den = shading._shading_fit(aligned, valid, n, light, 45.0, shading.MIN_SHADING)
         expected = shading.moderated_count(den, *shading._residual_sums(obs, use, fit, den), noise, dof) if moderate \

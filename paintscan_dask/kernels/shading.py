@@ -297,7 +297,7 @@ def reflectance_kernel(aligned, valid, normal, light, H, *, incidence_deg=DEFAUL
     noise is moderated by its own residuals (``moderated_count``), without it every pixel has
     sigma^2. ``metric_noise``: see ``estimation.estimate_reflectance``.
     """
-    rho, count = combined_moderated(aligned, valid, normal, light, incidence_deg, noise=noise, noise_dof=noise_dof,
+    rho, count = _combined_moderated(aligned, valid, normal, light, incidence_deg, noise=noise, noise_dof=noise_dof,
                                     min_shading=min_shading)
     # rho keeps its dtype (float32 from a float32 cube): the estimators compute in float64 (local-wiener
     # partly in float32) either way, and a float32 rho gets its float32 result without a float64 copy
@@ -305,7 +305,7 @@ def reflectance_kernel(aligned, valid, normal, light, H, *, incidence_deg=DEFAUL
     return s.astype(REFLECTANCE_DTYPE, copy=False)
 
 
-def combined_moderated(aligned, valid, normal, light, incidence_deg=DEFAULT_INCIDENCE_DEG, *, noise, noise_dof=None,
+def _combined_moderated(aligned, valid, normal, light, incidence_deg=DEFAULT_INCIDENCE_DEG, *, noise, noise_dof=None,
                        min_shading=MIN_SHADING):
     """The band values and counts that ``reflectance_kernel`` estimates from, in one compiled pass (kernel).
 
