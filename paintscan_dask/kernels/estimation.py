@@ -14,10 +14,12 @@ some prior moments (m, K) and a per-pixel diagonal noise covariance N:
 - each of them with ``"-bounded"``: the estimate projected onto [0, 1] (reflectance factors of
   non-fluorescent paints lie there; the projection can only reduce the error to a truth in [0, 1]).
 
-The default, ``"local-wiener-bounded"``, takes ~3.3 us per pixel on one core against ~21 us for
-``"adaptive-wiener-bounded"`` (docs/performance.md). On the held-out ColorChecker paints of the
-simulator (10 noise draws each) it gives mean RMSE / DE2000 0.0233 / 0.59 (ColorChecker),
-0.0177 / 0.58 (KM mixtures of it) and 0.0238 / 0.60 (Ohta's ColorChecker), where
+The default, ``"local-wiener-bounded"``, is compiled (numba): with it ``shading.reflectance_kernel``
+takes 5.2 CPU-us per pixel where its NumPy path (``local_wiener._local_rows``) took 13.0, measured
+side by side on a loaded shared machine (``benchmarks/kernel_costs.py --clock cpu``). On the
+held-out ColorChecker paints of the simulator (10 noise draws each) it gives mean RMSE / DE2000
+0.0233 / 0.59 (ColorChecker), 0.0177 / 0.58 (KM mixtures of it) and 0.0238 / 0.60 (Ohta's
+ColorChecker), where
 adaptive-wiener gives 0.0232 / 0.61, 0.0178 / 0.59 and 0.0236 / 0.62, and the paper's
 ``"wiener"`` 0.0302 / 0.85, 0.0208 / 0.71 and 0.0329 / 0.91 (``benchmarks/reflectance_estimators.py
 --noise-seeds 10``).
