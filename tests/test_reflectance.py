@@ -8,6 +8,7 @@ import pytest
 
 from paintscan_dask.kernels import estimation, shading
 from paintscan_dask.kernels import local_wiener as local
+from paintscan_dask.kernels._local_wiener_compiled import _expm1_positive
 from paintscan_dask.stages import reflectance as stage
 from paintscan_dask.evaluation import spectro
 from paintscan_dask.model.colour import delta_e2000, rmse
@@ -330,10 +331,7 @@ def test_chunked_equals_unchunked_and_dims(H, small_prior, method):
     assert lazy.dtype == np.float32 and lazy.shape == (N_WL, 13, 11)
     assert lazy.chunks == ((N_WL,), (5, 8), (4, 4, 3))
     out = lazy.compute(scheduler="threads")
-    if method == "local-wiener-bounded":  # BLAS rounds a row by its place in the block
-        assert_equal_to_rounding(out, whole)
-    else:
-        np.testing.assert_array_equal(out, whole)
+    np.testing.assert_array_equal(out, whole)
     assert np.all(np.isnan(out[:, 1, 1])) and np.isfinite(out[:, 0, 0]).all()
     err = np.sqrt(np.mean((out - truth) ** 2, axis=0))
     assert np.nanmean(err) < 0.06
@@ -496,20 +494,32 @@ def test_local_wiener_matches_its_definition_written_out(H):
     np.testing.assert_allclose(fast, _local_reference(rho, H, prior, sigma2), atol=2e-5)
 
 
-def test_local_wiener_is_per_pixel_whatever_the_batch(H, small_prior, monkeypatch):
-    """Row order and the other rows (other cells, other chunks) change a pixel's estimate by float32 rounding
-    only (BLAS rounds a row by its place in the block), far below the estimation error (~0.01)."""
+def test_local_wiener_is_per_pixel_whatever_the_batch(H, small_prior):
+    """Row order and the other rows (other cells) leave a pixel's estimate unchanged: the compiled kernel
+    takes one pixel at a time and its cell search is exact."""
     rng = np.random.default_rng(8)
     truth = km_mix(*reflectance_set("nist-cqs")[rng.integers(0, 15, (2, 3000))], rng.uniform(0, 1, (3000, 1)))
     rho = truth @ H.T
     noise = np.full_like(rho, 1e-4)
     whole = local.local_wiener(rho, H, small_prior, noise)
     perm = rng.permutation(len(rho))
-    assert_equal_to_rounding(local.local_wiener(rho[perm], H, small_prior, noise), whole[perm])
+    np.testing.assert_array_equal(local.local_wiener(rho[perm], H, small_prior, noise), whole[perm])
     for rows in (slice(0, 7), slice(5, 6)):  # a few pixels, one pixel
-        assert_equal_to_rounding(local.local_wiener(rho[rows], H, small_prior, noise[rows]), whole[rows])
+        np.testing.assert_array_equal(local.local_wiener(rho[rows], H, small_prior, noise[rows]), whole[rows])
+
+
+def test_numpy_local_rows_change_by_float32_rounding_with_the_batch(H, small_prior, monkeypatch):
+    """The NumPy reference: BLAS rounds a row by its place in the block, far below the estimation error (~0.01)."""
+    rng = np.random.default_rng(8)
+    truth = km_mix(*reflectance_set("nist-cqs")[rng.integers(0, 15, (2, 3000))], rng.uniform(0, 1, (3000, 1)))
+    rho = truth @ H.T
+    noise = np.full_like(rho, 1e-4)
+    ix = local._local_index(small_prior, H, np.ones(6, bool), np.median(noise, axis=0))
+    whole = local._local_rows(rho, noise, ix)
+    perm = rng.permutation(len(rho))
+    assert_equal_to_rounding(local._local_rows(rho[perm], noise, ix), whole[perm])
     monkeypatch.setattr(local, "_CHUNK", 256)  # cells split across chunks
-    assert_equal_to_rounding(local.local_wiener(rho, H, small_prior, noise), whole)
+    assert_equal_to_rounding(local._local_rows(rho, noise, ix), whole)
 
 
 def test_local_wiener_far_from_the_prior_stays_finite(H):
@@ -533,3 +543,81 @@ def test_dask_layer_shares_local_wiener_cells_between_tiles(H, small_prior):
     patterns = {k[2] for k in prior._cache if k[0] == "local"}
     assert len(patterns) == 2  # all six bands, and the white lamp's alone (pixel 0, 0)
     assert sum(1 for k in prior._cache if k[0] == "local") == 2
+
+
+# ------------------------------------------------------------------ compiled kernels against their NumPy references
+
+def _odd_rows(H, rows=37, cols=23, seed=11):
+    """rho (P, 6) and per-pixel noise of an odd, non-square patch of KM mixtures, some far from the prior."""
+    rng = np.random.default_rng(seed)
+    cc = reflectance_set("colorchecker")
+    truth = km_mix(*cc[rng.integers(0, 24, (2, rows * cols))], rng.uniform(0, 1, (rows * cols, 1)))
+    sigma2 = (0.003 * 0.9 * H.sum(axis=1)) ** 2 / rng.integers(1, 9, (rows * cols, 1))
+    rho = truth @ H.T + np.sqrt(sigma2) * rng.standard_normal((rows * cols, 6))
+    rho[::97] *= rng.uniform(0.2, 3.0, (len(rho[::97]), 6))  # off the paints' manifold
+    return rho, sigma2
+
+
+@pytest.mark.parametrize("observed", [slice(None), slice(0, 3), slice(3, 6)])
+def test_compiled_local_rows_equal_the_numpy_ones_to_float32_rounding(H, observed):
+    prior = default_prior()
+    rho, sigma2 = _odd_rows(H)
+    mask = np.zeros(6, bool)
+    mask[observed] = True
+    ix = local._local_index(prior, H, mask, np.median(sigma2, axis=0))
+    rho, sigma2 = rho[:, observed], sigma2[:, observed]
+    fast = local._local_rows_compiled(rho, sigma2, ix)
+    reference = local._local_rows(rho, sigma2, ix)
+    assert fast.dtype == np.float32 and fast.shape == reference.shape
+    diff = np.abs(fast - reference).max(axis=1)
+    # both round in float32 (weights, moments, estimates): measured 1.5e-5 at worst here, 3.1e-5 over the
+    # 512 x 512 block of the 2048 px run (99.9 % of its pixels within 1.4e-6)
+    assert diff.max() < 5e-5 and np.quantile(diff, 0.99) < 2e-6
+
+
+def test_compiled_local_rows_hand_singular_systems_to_the_pseudo_inverse(H):
+    prior = Prior(np.vstack([np.full(N_WL, 0.5), np.linspace(0.2, 0.8, N_WL)]), name="rank two")
+    rho = np.array([[0.5, 0.5, 0.5, 0.5, 0.5, 0.5]]) * H.sum(axis=1)
+    noise = np.zeros_like(rho)
+    ix = local._local_index(prior, H, np.ones(6, bool), np.full(6, 1e-8))
+    fast = local._local_rows_compiled(rho, noise, ix)
+    assert np.isfinite(fast).all()
+    np.testing.assert_array_equal(fast, local._local_rows(rho, noise, ix))
+
+
+def test_nearest_cells_equal_the_kd_tree(H):
+    prior = default_prior()
+    rho, sigma2 = _odd_rows(H, seed=12)
+    ix = local._local_index(prior, H, np.ones(6, bool), np.median(sigma2, axis=0))
+    z = np.vstack([rho, 40 * rho[:5], -rho[:5]]) @ ix.L  # the last ten beyond every cell's neighbour list
+    cell, delta = local._nearest_cells(z, ix)
+    tree_delta, tree_cell = ix.tree.query(z)
+    np.testing.assert_array_equal(cell, tree_cell)
+    np.testing.assert_allclose(delta, tree_delta, rtol=1e-12)
+
+
+def test_compiled_expm1_within_float32_rounding():
+    x = np.concatenate([np.geomspace(1e-30, 0.35, 500), np.linspace(0.35, 88.0, 5000)]).astype(np.float32)
+    out = np.empty(len(x), np.float32)
+    _expm1_positive(x, len(x), np.empty(len(x), np.int32), out)
+    exact = np.expm1(x.astype(np.float64))
+    assert np.abs(out / exact - 1).max() < 5e-7  # 4 float32 roundings
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
+@pytest.mark.parametrize("moderate", [True, False])
+def test_compiled_combine_equals_the_numpy_fit(H, dtype, moderate):
+    _, aligned, valid, normal, light = scene(H, rows=13, cols=11)
+    aligned = aligned.astype(dtype)
+    noise = shading.noise_variance(aligned, valid, normal, light, 45.0)
+    dof = shading.prior_dof_of(*shading.residual_variances(aligned, valid, normal, light, 45.0)) if moderate else None
+    for n in (normal, None):
+        rho, count = shading._combined_moderated(aligned, valid, n, light, 45.0, noise=noise, noise_dof=dof)
+        expected_rho, raw = shading.combine_observations(aligned, valid, n, light, 45.0)
+        obs, use, fit, den = shading._shading_fit(aligned, valid, n, light, 45.0, shading.MIN_SHADING)
+        expected = shading.moderated_count(den, *shading._residual_sums(obs, use, fit, den), noise, dof) if moderate \
+            else den
+        assert rho.dtype == expected_rho.dtype
+        np.testing.assert_allclose(rho, expected_rho, rtol=1e-6)  # float32 rounding of sums in another order
+        np.testing.assert_array_equal(np.isnan(rho), np.isnan(expected_rho))
+        np.testing.assert_allclose(count, expected, rtol=1e-12)

@@ -7,9 +7,11 @@ A pixel with first estimate z takes the cell c whose centre is nearest and weigh
 candidates j by ``max(exp((r^2 + |z - c|^2 - |z - z_j|^2) / (2 h^2)) - 1, 0)``: a Gaussian
 centred on the pixel, shifted to 0 on a ball of radius ``sqrt(r^2 + |z - c|^2)`` around it. Its
 prior second moment is ``LOCAL_BLEND`` of that weighted moment plus the rest of the global C.
-The weights, moments and estimates of a cell's pixels are three matrix products (float32, made
-safe by whitening each cell's moments); the b x b systems are solved in batches. ~3.3 us per
-pixel on one core (docs/performance.md).
+A compiled kernel (numba, ``_local_rows_compiled``) takes one pixel at a time: its cell by an
+exact search from its neighbour's cell, its weights, moments (about the cell's centre, whitened
+by the cell's spread, in float32) and estimate over the candidates inside its ball only, and its
+b x b system by Cholesky in float64. ``_local_rows``, three float32 matrix products per cell in
+NumPy, is its reference (the same estimates to float32 rounding).
 
 The constants were chosen on development splits of the default prior's own sets (docs/method.md,
 "reflectance"). A pixel far from every prior sample (the ColorChecker's white, 1.3 ball radii
@@ -27,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from paintscan_dask.kernels._local_wiener_compiled import _local_rows_kernel, _nearest_listed
 from paintscan_dask.kernels.wiener import band_patterns, first_estimate_metric, quantised_level
 from paintscan_dask.model.priors import Prior
 
@@ -45,7 +48,17 @@ LOCAL_KMEANS_ITERATIONS = 20
 
 _CHUNK = 8192  # pixels per chunk of local-wiener (its temporaries: ~1.3 kB per pixel)
 _MAX_LOG_WEIGHT = 60.0  # local-wiener: float32 weights stay below exp(60) ~ 1e26 (overflow at exp(88))
-_LOCAL_CACHE_ENTRIES = 8  # local-wiener indexes kept per prior (~16 MB each for the default prior)
+_LOCAL_CACHE_ENTRIES = 8  # local-wiener indexes kept per prior (~20 MB each for the default prior, by their sizes)
+_NEIGHBOUR_CELLS = 256
+"""Nearest other cells that each cell lists for the compiled search of a pixel's cell.
+
+A pixel whose cell the list cannot prove (its search ball reaches past the last listed cell)
+goes to the k-d tree: 5.1 % of the central 512 px block of the 2048 px simulated painting (seed 4242)."""
+_DESCENT_CELLS = 16
+"""The compiled cell search first moves to the nearest of its cell's first this many neighbours while closer.
+
+On the same block 8, 16 and 32 leave 5.6 %, 5.1 % and 5.1 % of the pixels to the tree, in
+0.094, 0.106 and 0.137 s of search; 16 costs the least with the tree's share."""
 
 
 def _kmeans(points, n_centres, *, iterations=LOCAL_KMEANS_ITERATIONS, seed=0):
@@ -82,10 +95,13 @@ class _LocalIndex:
     L: np.ndarray  # (b, b): z = rho_b @ L, Euclidean distance in z = distance between first estimates
     centres: np.ndarray  # (K, b): cell centres in z
     tree: object  # cKDTree of the centres
+    neighbours: np.ndarray  # (K, k) int32: each cell and its nearest other cells, nearest first
+    neighbour_dist: np.ndarray  # (K, k): their distances from the cell's centre
     candidates: np.ndarray  # (K, m): indices of the prior samples nearest each centre, nearest first
     radius2: np.ndarray  # (K,): r^2, the squared distance of the LOCAL_NEIGHBOURS-th candidate
     width2: np.ndarray  # (K,): h^2, the squared median distance of the first LOCAL_NEIGHBOURS
     U: np.ndarray  # (K, b + 1, m) float32: log(1 + weight) of the candidates = [z, 1] @ U[c]
+    bias: np.ndarray  # (K, m) float32: log(1 + weight) = (z - centre) @ U[c, :b] + bias[c]
     fallback: np.ndarray  # (K, m) float32: the weights at the centre itself (never all 0)
     log_weight_bound: np.ndarray  # (K, 2): log(1 + weight) <= [0] + [1] * |z - centre|
     hs_centres: np.ndarray  # (K, b): the centres in rho (H s) units
@@ -151,11 +167,14 @@ def _local_index(prior: Prior, H, observed, noise_level) -> _LocalIndex:
     HC = Hb @ prior.correlation
     A_global = (1 - blend) * (HC @ Hb.T)
     mu = np.einsum("kb,kbc->kc", hs_centres, whiten)
+    tree = cKDTree(centres)
+    near_dist, near = tree.query(centres, k=min(len(centres), _NEIGHBOUR_CELLS + 1))
     entry = _LocalIndex(
-        L=L, centres=centres, tree=cKDTree(centres), candidates=cand.astype(np.int32), radius2=r2, width2=h2,
+        L=L, centres=centres, tree=tree, neighbours=near.reshape(len(centres), -1).astype(np.int32),
+        neighbour_dist=near_dist.reshape(len(centres), -1), candidates=cand.astype(np.int32), radius2=r2, width2=h2,
         U=(U - np.concatenate([np.zeros((len(U), b, m)), np.einsum("kb,kbm->km", centres, U[:, :b])[:, None]],
                               axis=1)).astype(np.float32),  # for [z, 1] rather than [z - centre, 1]
-        fallback=fallback.astype(np.float32),
+        bias=bias.astype(np.float32), fallback=fallback.astype(np.float32),
         log_weight_bound=np.stack([bias.max(axis=1), np.sqrt((Y ** 2).sum(axis=2)).max(axis=1) / h2], axis=1),
         hs_centres=hs_centres, whiten=whiten, mu_whitened=mu,
         A_whitened=whiten.transpose(0, 2, 1) @ A_global @ whiten + blend * mu[:, :, None] * mu[:, None, :],
@@ -198,15 +217,15 @@ def local_wiener(rho, H, prior: Prior, noise, *, level=None):
     """
     patterns, inverse = band_patterns(np.isfinite(rho))
     if len(patterns) == 1 and patterns[0].all():  # the common case: every band of every pixel
-        return _local_rows(rho, noise, _local_index(prior, H, patterns[0],
-                                                    np.median(noise, axis=0) if level is None else level))
-    out = np.full((len(rho), H.shape[1]), np.nan)
+        return _local_rows_compiled(rho, noise, _local_index(prior, H, patterns[0],
+                                                             np.median(noise, axis=0) if level is None else level))
+    out = np.full((len(rho), H.shape[1]), np.nan, np.float32)
     for p, observed in enumerate(patterns):
         if not observed.any():
             continue
         rows = np.flatnonzero(inverse == p)
         index = _local_index(prior, H, observed, np.median(noise[rows], axis=0) if level is None else level)
-        out[rows] = _local_rows(rho[np.ix_(rows, observed)], noise[np.ix_(rows, observed)], index)
+        out[rows] = _local_rows_compiled(rho[np.ix_(rows, observed)], noise[np.ix_(rows, observed)], index)
     return out
 
 
@@ -323,3 +342,43 @@ def _cholesky_solve(A, r):
     if bad.any():
         x[bad] = (np.linalg.pinv(A[bad], hermitian=True) @ r[bad][..., None])[..., 0]
     return x
+
+
+# ----------------------------------------------------------------------------- compiled kernel
+
+def _local_rows_compiled(r, noise, ix: _LocalIndex):
+    """``_local_rows`` compiled (numba), one pixel at a time: the same estimates to float32 rounding.
+
+    Per pixel only the candidates inside its ball (about half of them) enter the moments and the
+    estimate, and the b x b system is solved in float64 right away; the cell's whitened candidates
+    are set up once per run of pixels of one cell (pixels are taken in cell order). The nearest
+    cell comes from ``_nearest_cells``. Rows whose system is not numerically positive definite
+    go to ``_local_rows`` (its pseudo-inverse).
+    """
+    P, b = r.shape
+    z = r @ ix.L
+    cell, delta = _nearest_cells(z, ix)
+    order = np.argsort(cell.astype(np.int16 if len(ix.centres) < 2 ** 15 else np.int32), kind="stable")
+    out = np.empty((P, ix.samples.shape[1]), np.float32)
+    bad = _local_rows_kernel(r, noise, z, cell, delta, order, ix.centres, ix.U, ix.bias, ix.log_weight_bound,
+                             ix.fallback, ix.hs, ix.hs_centres, ix.whiten, ix.mu_whitened, ix.A_whitened,
+                             ix.noise_whiten, ix.HC_whitened, ix.candidates, ix.samples, ix.blend, _MAX_LOG_WEIGHT, out)
+    if bad.any():
+        out[bad] = _local_rows(r[bad], noise[bad], ix)
+    return out
+
+
+def _nearest_cells(z, ix: _LocalIndex):
+    """The cell (nearest centre) of each row of z (P, b) and the distance to its centre, as ``ix.tree.query``.
+
+    Rows are taken in order, each starting from the previous row's cell (neighbouring pixels share
+    cells); ``_nearest_listed`` proves the nearest from the cell's list of neighbours, the k-d tree
+    answers the rows it cannot.
+    """
+    cell = np.empty(len(z), np.intp)
+    delta = np.empty(len(z))
+    unresolved = _nearest_listed(z, ix.centres, ix.neighbours, ix.neighbour_dist, min(_DESCENT_CELLS,
+                                 ix.neighbours.shape[1]), cell, delta)
+    if unresolved.any():
+        delta[unresolved], cell[unresolved] = ix.tree.query(z[unresolved])
+    return cell, delta
