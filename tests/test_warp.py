@@ -166,3 +166,46 @@ def test_warp_stage_stores_the_lazy_cubes_bit_for_bit_from_one_resampling(rotate
     np.testing.assert_array_equal(aligned[...], aligned_cube(archive, chunk=64).compute())
     np.testing.assert_array_equal(saturated[...], saturated_cube(archive, chunk=64).compute())
     assert saturated[...].any()
+
+
+@pytest.mark.parametrize("angle", [0.0, 12.0, 45.0, 91.0, 180.0])
+def test_compiled_bilinear_reproduces_map_coordinates_bit_for_bit(angle):
+    from paintscan_dask.kernels.resampling import resample, resample_ndimage
+
+    rng = np.random.default_rng(int(angle))
+    planes = rng.uniform(0, 30, (3, 37, 53)).astype(np.float32)
+    planes[0, 3, 4], planes[1, 10, 11], planes[2, 20, 5] = np.nan, np.inf, -np.inf
+    t = np.deg2rad(angle)
+    # reaches past every edge of the input: the clamped ("nearest") positions are compared too
+    matrix = np.array([[np.cos(t), -np.sin(t), rng.uniform(-20, 40)], [np.sin(t), np.cos(t), rng.uniform(-20, 40)]])
+    for values in (planes, np.nan_to_num(planes[1:2], posinf=0, neginf=0)):
+        got = resample(values, matrix, (41, 29))
+        with np.errstate(over="ignore"):  # the reference casts the float64 maximum (nan_to_num of inf)
+            expected = resample_ndimage(values, matrix, (41, 29))
+        np.testing.assert_array_equal(got, expected)
+        assert got.dtype == np.float32 and got.shape == values.shape[:-2] + (41, 29)
+
+
+def test_compiled_white_normalise_is_the_numpy_arithmetic():
+    from paintscan_dask.kernels.resampling import white_normalise_numpy
+
+    rng = np.random.default_rng(3)
+    raw = rng.integers(0, 65536, (2, 3, 17, 23)).astype(np.uint16)
+    white = rng.integers(0, 65536, (2, 3, 17, 23)).astype(np.uint16)
+    white[0, 1, :2] = 0
+    got = white_normalise(raw, white, signal())
+    np.testing.assert_array_equal(got, white_normalise_numpy(raw, white, signal()))
+    assert np.isnan(got[0, 1, :2]).all() and np.isfinite(got[0, 1, 2:]).all()
+
+
+def test_coverage_is_the_margin_test_on_mapped_pixel_centres():
+    affine = placement_affine(30.0, (2.5, -3.0), (20.0, 15.0))
+    rows, cols = slice(3, 40), slice(5, 36)
+    r, c = np.mgrid[rows, cols]
+    x = affine[0, 0] * c + affine[0, 1] * r + affine[0, 2]
+    y = affine[1, 0] * c + affine[1, 1] * r + affine[1, 2]
+    for margin in (0, 2):
+        expected = (x >= margin) & (x <= 33 - 1 - margin) & (y >= margin) & (y <= 29 - 1 - margin)
+        got = coverage(affine, rows, cols, (29, 33), margin)
+        assert expected.any() and not expected.all()
+        np.testing.assert_array_equal(got, expected)
