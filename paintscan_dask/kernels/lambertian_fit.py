@@ -13,7 +13,11 @@ from __future__ import annotations
 
 import itertools
 
+import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 
 def lambertian_residuals(intensity, light, valid):
@@ -118,3 +122,206 @@ def relative_residual(intensity, light, valid):
     mean = np.sum(np.where(valid, intensity, 0), axis=0) / np.maximum(valid.sum(axis=0), 1)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.nan_to_num((intensity - pred) / np.maximum(pred, 0.3 * mean))
+
+
+def consensus_fit_numba(intensity, light, valid, limit, *, min_kept):
+    """``consensus_fit`` compiled, pixel by pixel: same arguments, same results.
+
+    The three-observation fits reproduce the NumPy version's arithmetic bit for bit, the BLAS
+    products included (``_dot3``): their costs decide between exact fits, which tie but for
+    rounding. The least-squares fits sum in another order, so their residuals differ by float64
+    rounding; where a decision could turn on that (a residual within ``UNSURE`` of ``limit``, a
+    near tie in the top-up), the pixel is redone by ``consensus_fit`` itself.
+    """
+    trios = np.array(list(itertools.combinations(range(len(light)), 3)), dtype=np.int64)
+    solvable = np.array([abs(np.linalg.det(light[t])) >= 1e-6 for t in trios], dtype=bool)
+    trios = trios[solvable]
+    inverses = np.array([np.linalg.inv(light[t]) for t in trios]).reshape(-1, 3, 3)
+    intensity = np.ascontiguousarray(intensity, np.float64)
+    light = np.ascontiguousarray(light, np.float64)
+    limit = np.ascontiguousarray(limit, np.float64)
+    original = valid.copy()
+    rel = np.empty(intensity.shape)
+    bright = np.zeros(intensity.shape, bool)
+    unsure = np.zeros(intensity.shape[1], bool)
+    doubt = np.nonzero(_doubt_pixels(intensity, light, valid, limit, UNSURE, rel, unsure))[0]
+    if doubt.size:
+        sub = np.ascontiguousarray(intensity[:, doubt])
+        usable = np.ascontiguousarray(valid[:, doubt])
+        keep = np.empty(usable.shape, bool)
+        sub_unsure = np.zeros(doubt.size, bool)
+        _trio_consensus(sub, usable, limit[doubt], light, trios, inverses, UNSURE, keep, sub_unsure)
+        sub_rel = np.empty(sub.shape)
+        sub_bright = np.zeros(sub.shape, bool)
+        _top_up(sub, light, usable, keep, int(min_kept), UNSURE, sub_rel, sub_bright, sub_unsure)
+        rel[:, doubt], bright[:, doubt], valid[:, doubt] = sub_rel, sub_bright, keep
+        unsure[doubt] |= sub_unsure
+    redo = np.nonzero(unsure)[0]
+    if redo.size:
+        again = original[:, redo]
+        rel[:, redo], bright[:, redo] = consensus_fit(intensity[:, redo], light, again, limit[redo], min_kept=min_kept)
+        valid[:, redo] = again
+    return rel, bright
+
+
+UNSURE = 1e-9
+"""Relative margin within which the compiled fits leave a decision to the NumPy version: float64
+rounding of the residuals is ~1e-15."""
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """``a * b + c`` rounded once (``llvm.fma``)."""
+    def codegen(context, builder, signature, args):
+        double = ir.DoubleType()
+        fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(double, [double] * 3), "llvm.fma.f64")
+        return builder.call(fma, args)
+    return types.float64(types.float64, types.float64, types.float64), codegen
+
+
+@numba.njit(nogil=True, cache=True)
+def _dot3(a0, a1, a2, b0, b1, b2):
+    """``a . b`` as OpenBLAS's dgemm computes a product over three terms: ``fma(a2, b2, fma(a1, b1,
+    a0 b0))`` (0 mismatches in 7,700 products of (3, 3) and (8, 3) by (3, 700) matrices, x86-64)."""
+    return _fma(a2, b2, _fma(a1, b1, a0 * b0))
+
+
+@numba.njit(nogil=True, cache=True)
+def _nan_to_num(v):
+    if v != v:
+        return 0.0
+    if v == np.inf:
+        return 1.7976931348623157e308
+    if v == -np.inf:
+        return -1.7976931348623157e308
+    return v
+
+
+@numba.njit(nogil=True, cache=True)
+def _relative_residual_pixel(intensity, light, valid, p, out):
+    """``relative_residual`` of pixel ``p`` (column of ``intensity`` and ``valid``) into ``out`` (D,)."""
+    d = light.shape[0]
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    b0 = b1 = b2 = 0.0
+    total = 0.0
+    count = 0
+    for j in range(d):
+        if valid[j, p]:
+            lx, ly, lz = light[j, 0], light[j, 1], light[j, 2]
+            a00 += lx * lx
+            a01 += lx * ly
+            a02 += lx * lz
+            a11 += ly * ly
+            a12 += ly * lz
+            a22 += lz * lz
+            v = intensity[j, p]
+            b0 += lx * v
+            b1 += ly * v
+            b2 += lz * v
+            total += v
+            count += 1
+    a00, a11, a22 = a00 + 1e-9, a11 + 1e-9, a22 + 1e-9
+    c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
+    c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
+    inverse_det = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
+    m0 = (c00 * b0 + c01 * b1 + c02 * b2) * inverse_det
+    m1 = (c01 * b0 + c11 * b1 + c12 * b2) * inverse_det
+    m2 = (c02 * b0 + c12 * b1 + c22 * b2) * inverse_det
+    floor = 0.3 * (total / max(count, 1))
+    for j in range(d):
+        pred = light[j, 0] * m0 + light[j, 1] * m1 + light[j, 2] * m2
+        out[j] = _nan_to_num((intensity[j, p] - pred) / np.maximum(pred, floor))
+
+
+@numba.njit(nogil=True, cache=True)
+def _near(a, b, tol):
+    return abs(a - b) <= tol * max(abs(a), abs(b))
+
+
+@numba.njit(nogil=True, cache=True)
+def _trio_consensus(intensity, usable, limit, light, trios, inverses, tol, keep, unsure):
+    """``_best_consensus`` on the (D, P) columns into ``keep`` (D, P); flags in ``unsure`` the pixels
+    with a residual within ``tol`` of ``limit``. The fits through unusable or back-facing trios,
+    which cannot win, are skipped."""
+    d, n_pixels = intensity.shape
+    inliers = np.empty(d, np.bool_)
+    for p in range(n_pixels):
+        lim = limit[p]
+        total, used = 0.0, 0
+        for j in range(d):
+            total += intensity[j, p] if usable[j, p] else 0.0
+            used += usable[j, p]
+        floor = 0.3 * total / max(used, 1)
+        best_count, best_cost = -1, np.inf
+        for t in range(trios.shape[0]):
+            i0, i1, i2 = trios[t, 0], trios[t, 1], trios[t, 2]
+            if not (usable[i0, p] and usable[i1, p] and usable[i2, p]):
+                continue
+            v0, v1, v2 = intensity[i0, p], intensity[i1, p], intensity[i2, p]
+            m2 = _dot3(inverses[t, 2, 0], inverses[t, 2, 1], inverses[t, 2, 2], v0, v1, v2)
+            if m2 <= 0:
+                continue
+            m0 = _dot3(inverses[t, 0, 0], inverses[t, 0, 1], inverses[t, 0, 2], v0, v1, v2)
+            m1 = _dot3(inverses[t, 1, 0], inverses[t, 1, 1], inverses[t, 1, 2], v0, v1, v2)
+            count, cost = 0, 0.0
+            for j in range(d):
+                inliers[j] = False
+                if usable[j, p]:
+                    pred = _dot3(light[j, 0], light[j, 1], light[j, 2], m0, m1, m2)
+                    e = (intensity[j, p] - pred) / np.maximum(pred, floor)
+                    unsure[p] |= _near(abs(e), lim, tol)
+                    if abs(e) <= lim:
+                        inliers[j] = True
+                        count += 1
+                        cost += e * e
+            if count > best_count or (count == best_count and cost < best_cost):
+                best_count, best_cost = count, cost
+                for j in range(d):
+                    keep[j, p] = inliers[j]
+        if best_count < 3:
+            for j in range(d):
+                keep[j, p] = usable[j, p]
+
+
+@numba.njit(nogil=True, cache=True)
+def _doubt_pixels(intensity, light, valid, limit, tol, rel, unsure):
+    """Least-squares residuals ``rel`` (D, P) of every pixel over ``valid``; True where one exceeds ``limit``."""
+    d, n_pixels = intensity.shape
+    r = np.empty(d)
+    doubt = np.zeros(n_pixels, np.bool_)
+    for p in range(n_pixels):
+        _relative_residual_pixel(intensity, light, valid, p, r)
+        for j in range(d):
+            rel[j, p] = r[j]
+            if valid[j, p]:
+                doubt[p] |= abs(r[j]) > limit[p]
+                unsure[p] |= _near(abs(r[j]), limit[p], tol)
+    return doubt
+
+
+@numba.njit(nogil=True, cache=True)
+def _top_up(intensity, light, usable, keep, min_kept, tol, rel, bright, unsure):
+    """``consensus_fit``'s refit and top-up of the columns ``keep`` (D, P); fills ``rel`` and ``bright``."""
+    d, n_pixels = intensity.shape
+    r = np.empty(d)
+    for p in range(n_pixels):
+        _relative_residual_pixel(intensity, light, keep, p, r)
+        kept, n_usable = 0, 0
+        for j in range(d):
+            kept += keep[j, p]
+            n_usable += usable[j, p]
+        while kept < min(min_kept, n_usable):
+            closest, smallest = 0, np.inf
+            for j in range(d):
+                if usable[j, p] and not keep[j, p] and abs(r[j]) < smallest:
+                    closest, smallest = j, abs(r[j])
+            for j in range(d):
+                if usable[j, p] and not keep[j, p] and j != closest:
+                    unsure[p] |= _near(abs(r[j]), smallest, tol)
+            keep[closest, p] = True
+            kept += 1
+            _relative_residual_pixel(intensity, light, keep, p, r)
+        for j in range(d):
+            rel[j, p] = r[j]
+            bright[j, p] = usable[j, p] and not keep[j, p] and r[j] > 0
+            unsure[p] |= usable[j, p] and not keep[j, p] and abs(r[j]) <= tol
