@@ -325,3 +325,54 @@ def _top_up(intensity, light, usable, keep, min_kept, tol, rel, bright, unsure):
             rel[j, p] = r[j]
             bright[j, p] = usable[j, p] and not keep[j, p] and r[j] > 0
             unsure[p] |= usable[j, p] and not keep[j, p] and abs(r[j]) <= tol
+
+
+def trimmed_residuals(intensity, light, valid, *, trim):
+    """|relative residual| (D, P) of the least-squares fit after setting aside, ``trim`` times, each
+    pixel's worst observation (while it keeps more than 4), and the mask (D, P) of those kept."""
+    kept = valid.copy()
+    columns = np.arange(valid.shape[-1])
+    for _ in range(trim):
+        rel = relative_residual(intensity, light, kept)
+        worst = np.argmax(np.where(kept, np.abs(rel), -np.inf), axis=0)
+        kept[worst, columns] &= kept.sum(axis=0) <= 4
+    return np.abs(relative_residual(intensity, light, kept)), kept
+
+
+def trimmed_residuals_numba(intensity, light, valid, *, trim):
+    """``trimmed_residuals`` compiled; a pixel whose worst observation is a near tie (``UNSURE``) is
+    redone by ``trimmed_residuals``, so the kept observations are the NumPy version's and the
+    residuals agree to float64 rounding."""
+    intensity = np.ascontiguousarray(intensity, np.float64)
+    light = np.ascontiguousarray(light, np.float64)
+    kept = np.array(valid, dtype=bool, order="C")
+    residual = np.empty(intensity.shape)
+    unsure = np.zeros(intensity.shape[1], bool)
+    _trimmed_residuals(intensity, light, kept, int(trim), UNSURE, residual, unsure)
+    redo = np.nonzero(unsure)[0]
+    if redo.size:
+        residual[:, redo], kept[:, redo] = trimmed_residuals(intensity[:, redo], light, valid[:, redo], trim=trim)
+    return residual, kept
+
+
+@numba.njit(nogil=True, cache=True)
+def _trimmed_residuals(intensity, light, kept, trim, tol, residual, unsure):
+    d, n_pixels = intensity.shape
+    r = np.empty(d)
+    for p in range(n_pixels):
+        for _ in range(trim):
+            _relative_residual_pixel(intensity, light, kept, p, r)
+            worst, largest, count = 0, -np.inf, 0
+            for j in range(d):
+                if kept[j, p]:
+                    count += 1
+                    if abs(r[j]) > largest:
+                        worst, largest = j, abs(r[j])
+            if count > 4:
+                for j in range(d):
+                    if kept[j, p] and j != worst:
+                        unsure[p] |= _near(abs(r[j]), largest, tol)
+                kept[worst, p] = False
+        _relative_residual_pixel(intensity, light, kept, p, r)
+        for j in range(d):
+            residual[j, p] = abs(r[j])

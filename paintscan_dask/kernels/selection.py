@@ -40,11 +40,13 @@ from __future__ import annotations
 
 import inspect
 
+import numba
 import numpy as np
 from scipy import ndimage
 
 from paintscan_dask.errors import PaintscanError
-from paintscan_dask.kernels.lambertian_fit import backward_fit, consensus_fit, relative_residual
+from paintscan_dask.kernels.lambertian_fit import (backward_fit, consensus_fit_numba, relative_residual,
+                                                   trimmed_residuals_numba)
 from paintscan_dask.parameters import check_choice
 
 
@@ -52,6 +54,38 @@ def usable(aligned, saturated=None):
     """(D, L, ...) bool: covered (no NaN channel) and not saturated."""
     ok = np.all(np.isfinite(aligned), axis=2)
     return ok if saturated is None else ok & ~np.asarray(saturated, bool)
+
+
+def intensity_and_usable(aligned, saturated=None):
+    """``lambertian_select``'s inputs in one compiled pass: the sum of each observation's channels
+    (``np.nansum`` over axis 2, in float64, same order) and ``usable``, both (D, L, P)."""
+    d, n_lamp, n_channel = aligned.shape[:3]
+    values = np.ascontiguousarray(aligned).reshape(d, n_lamp, n_channel, -1)
+    if values.dtype not in (np.float32, np.float64):
+        values = values.astype(np.float32)
+    clipped = (np.zeros((d, n_lamp, 1), bool) if saturated is None
+               else np.ascontiguousarray(saturated, dtype=bool).reshape(d, n_lamp, -1))
+    intensity = np.empty((d, n_lamp, values.shape[-1]))
+    valid = np.empty(intensity.shape, bool)
+    _intensity_and_usable(values, clipped, intensity, valid)
+    return intensity, valid
+
+
+@numba.njit(nogil=True, cache=True)
+def _intensity_and_usable(values, clipped, intensity, valid):
+    d, n_lamp, n_channel, n_pixels = values.shape
+    for j in range(d):
+        for k in range(n_lamp):
+            for p in range(n_pixels):
+                total = 0.0
+                ok = not clipped[j, k, min(p, clipped.shape[2] - 1)]
+                for c in range(n_channel):
+                    v = np.float64(values[j, k, c, p])
+                    ok &= np.isfinite(v)
+                    v = 0.0 if np.isnan(v) else v
+                    total = v if c == 0 else total + v
+                intensity[j, k, p] = total
+                valid[j, k, p] = ok
 
 
 def quantile_over_directions(values, valid, q):
@@ -160,12 +194,10 @@ def lambertian_select(aligned, light, saturated=None, *, threshold=8.0, noise=0.
     (D, L, ...) bool
     """
     aligned = np.asarray(aligned)
-    valid = usable(aligned, saturated)
-    d, n_lamp = valid.shape[:2]
-    spatial = valid.shape[2:]
-    intensity = np.nansum(np.asarray(aligned, np.float64), axis=2).reshape(d, n_lamp, -1)
+    d, n_lamp = aligned.shape[:2]
+    spatial = aligned.shape[3:]
+    intensity, valid = intensity_and_usable(aligned, saturated)
     light = np.asarray(light, np.float64)
-    valid = valid.reshape(d, n_lamp, -1)
     for k in range(n_lamp):
         level = quantile_over_directions(intensity[:, k], valid[:, k], 0.75)
         valid[:, k] &= ~(intensity[:, k] < dark * level)
@@ -177,8 +209,8 @@ def lambertian_select(aligned, light, saturated=None, *, threshold=8.0, noise=0.
     check_choice("fit", fit, FITS)
     for k in range(n_lamp):
         if fit == "consensus":
-            rel[:, k], bright[:, k] = consensus_fit(intensity[:, k], light[:, k], valid[:, k], threshold * scale,
-                                                    min_kept=min_kept)
+            rel[:, k], bright[:, k] = consensus_fit_numba(intensity[:, k], light[:, k], valid[:, k],
+                                                          threshold * scale, min_kept=min_kept)
         else:
             rel[:, k], bright[:, k] = backward_fit(intensity[:, k], light[:, k], valid[:, k], threshold * scale,
                                                    min_kept=min_kept, max_drop=max_drop)
@@ -208,15 +240,9 @@ def local_scatter(intensity, light, valid, spatial, *, floor, size):
     d, n_lamp = valid.shape[:2]
     residual = np.zeros(valid.shape)
     kept = np.zeros(valid.shape, bool)
-    columns = np.arange(valid.shape[-1])
     for k in range(n_lamp):
-        trimmed = valid[:, k].copy()
-        for _ in range(SCATTER_TRIM):
-            rel = relative_residual(intensity[:, k], light[:, k], trimmed)
-            worst = np.argmax(np.where(trimmed, np.abs(rel), -np.inf), axis=0)
-            trimmed[worst, columns] &= trimmed.sum(axis=0) <= 4
-        residual[:, k] = np.abs(relative_residual(intensity[:, k], light[:, k], trimmed))
-        kept[:, k] = trimmed
+        residual[:, k], kept[:, k] = trimmed_residuals_numba(intensity[:, k], light[:, k], valid[:, k],
+                                                             trim=SCATTER_TRIM)
     per_pixel = 1.4826 * median_over_directions(residual.reshape(d * n_lamp, -1), kept.reshape(d * n_lamp, -1))
     per_pixel = np.where(np.isfinite(per_pixel), per_pixel, floor).reshape(spatial)  # nothing usable: the floor
     return np.maximum(ndimage.median_filter(per_pixel, size=size, mode="nearest"), floor)
