@@ -1,23 +1,29 @@
 """What each stage's kernel costs per pixel, on one block of a finished archive (run by hand).
 
-    python benchmarks/kernel_costs.py ARCHIVE [--repeats 3] [--checkouts OLD NEW]
+    python benchmarks/kernel_costs.py ARCHIVE [--repeats 3] [--checkouts OLD NEW] [--clock cpu] [--compile]
 
 Times each per-block kernel of the default workflow on the central 512 x 512 px block of the
 painting, on one core (BLAS limited to one thread), and prints seconds per block and core-us per
 pixel of painting:
 
 - warp: ``warp``'s block function, every direction (it reads its raw and white windows itself);
+- warp-read: of which the reads of those windows alone (``raw`` and ``white_raw``, as the block
+  function slices them; not counted again in the total);
 - select: ``select_observations`` on the block plus its halo, with the archive's ``valid`` attrs;
 - normals: ``normals_from_observations``;
 - reflectance: ``reflectance_kernel`` with the archive's noise attrs;
 - height: ``robust_poisson`` of the 768 px window around the block (the stage's overlap).
 
-Inputs are read before the clock starts (except the warp's windows). Registration is one global
-fit, not a per-block kernel: its time is the ``register`` entry of the archive's stage timings.
+Inputs are read before the clock starts (except the warp's windows). Each kernel runs once
+before it is timed: the compiled (numba) kernels load from their cache, or compile, on their
+first call in a process (``--compile`` times that first call instead, with an empty cache).
+Registration is one global fit, not a per-block kernel: its time is the ``register`` entry of the
+archive's stage timings.
 
-``--checkouts OLD NEW`` runs the measurement once per checkout (``PYTHONPATH`` set to each),
-alternating ``--repeats`` times, and prints the medians side by side with their ratio: the
-machine is shared, so only figures measured together compare.
+``--clock cpu`` counts the process's CPU seconds instead of wall seconds. ``--checkouts OLD NEW``
+runs the measurement once per checkout (``PYTHONPATH`` set to each), alternating ``--repeats``
+times, and prints the medians side by side with their ratio: the machine is shared, so only
+figures measured together compare.
 """
 
 from __future__ import annotations
@@ -28,22 +34,25 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
 
 BLOCK = 512
 WINDOW = 768
-KERNELS = ("warp", "select", "normals", "reflectance", "height")
+KERNELS = ("warp", "warp-read", "select", "normals", "reflectance", "height")
 
 
-def measure(archive: str) -> dict:
-    """Seconds of each kernel on the central block, once."""
+def measure(archive: str, first_call: bool = False, clock: str = "wall") -> dict:
+    """Seconds of each kernel on the central block, once (``first_call``: its first call in the process;
+    ``clock="cpu"``: the process's CPU seconds, all threads, rather than the wall clock)."""
     import zarr
 
     from paintscan_dask.kernels import photometric_stereo as normals, selection as select
     from paintscan_dask.kernels import integration
     from paintscan_dask.stages import warp
+    from paintscan_dask.kernels.resampling import SUPPORT_PX, source_window
     from paintscan_dask.kernels.shading import reflectance_kernel
     from paintscan_dask.model.priors import as_prior
     from paintscan_dask.stages.observations import observations
@@ -76,8 +85,18 @@ def measure(archive: str) -> dict:
     warp_block = warp._block_function(path, affines, signal, (scan_rows, scan_cols), warp.DEFAULT_KERNEL,
                                       warp.DEFAULT_DTYPE, "warped")
     location = {None: {"array-location": [(0, n_dir), (0, n_lamp), (0, 4), (r0, r0 + BLOCK), (c0, c0 + BLOCK)]}}
+    raw, white = group["raw"], group["white_raw"]
+
+    def read_windows():
+        for j, affine in enumerate(affines):
+            wr0, wr1, wc0, wc1 = source_window(affine, *block, (scan_rows, scan_cols),
+                                               SUPPORT_PX[warp.DEFAULT_KERNEL] + 1)
+            raw[j, :, :, wr0:wr1, wc0:wc1]
+            (white[j] if white.ndim == 5 else white)[..., wr0:wr1, wc0:wc1]
+
     kernels = {
         "warp": lambda: warp_block(block_info=location),
+        "warp-read": read_windows,
         "select": lambda: select.select_observations(a_halo, obs.light, s_halo, method="lambertian", **select_params),
         "normals": lambda: normals.normals_from_observations(aligned, valid, obs.light, weights=weights),
         "reflectance": lambda: reflectance_kernel(
@@ -85,12 +104,14 @@ def measure(archive: str) -> dict:
             noise_dof=noise_dof, metric_noise=noise / aligned.shape[0]),
         "height": lambda: integration.robust_poisson(p, q, pitch_mm=pitch, scale_um=scale),
     }
-    kernels["reflectance"]()  # builds the prior's local-Wiener index once (cached per process)
     seconds = {}
     for name in KERNELS:
-        start = time.perf_counter()
+        if not first_call:
+            kernels[name]()  # the reflectance prior's local-Wiener index, numba's cache: once per process
+        timer = time.process_time if clock == "cpu" else time.perf_counter
+        start = timer()
         kernels[name]()
-        seconds[name] = time.perf_counter() - start
+        seconds[name] = timer() - start
     return seconds
 
 
@@ -101,9 +122,13 @@ def one_core_env(pythonpath: str | None = None) -> dict:
     return env
 
 
-def run_once(archive: str, pythonpath: str | None) -> dict:
-    out = subprocess.run([sys.executable, __file__, archive, "--once"], env=one_core_env(pythonpath),
-                         capture_output=True, text=True, check=True).stdout
+def run_once(archive: str, pythonpath: str | None, first_call: bool = False, clock: str = "wall") -> dict:
+    env = one_core_env(pythonpath)
+    with tempfile.TemporaryDirectory() as cache:
+        if first_call:
+            env["NUMBA_CACHE_DIR"] = cache
+        out = subprocess.run([sys.executable, __file__, archive, "--once", "--clock", clock]
+                             + ["--compile"] * first_call, env=env, capture_output=True, text=True, check=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -116,22 +141,28 @@ def main(argv=None):
     ap.add_argument("archive")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--checkouts", nargs=2, metavar=("OLD", "NEW"), help="two source trees to compare")
+    ap.add_argument("--compile", action="store_true",
+                    help="time each kernel's first call in a process with an empty numba cache")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                    help="wall seconds, or the process's CPU seconds (steadier on a shared machine)")
     ap.add_argument("--once", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.once:
-        print(json.dumps(measure(args.archive)))
+        print(json.dumps(measure(args.archive, first_call=args.compile, clock=args.clock)))
         return
     trees = args.checkouts or [None]
     runs = {tree: [] for tree in trees}
     for _ in range(args.repeats):
         for tree in trees:
-            runs[tree].append(run_once(args.archive, tree))
+            runs[tree].append(run_once(args.archive, tree, first_call=args.compile, clock=args.clock))
     medians = {tree: {k: statistics.median(r[k] for r in runs[tree]) for k in KERNELS} for tree in trees}
-    print(f"medians of {args.repeats}, one {BLOCK} px block, one core; core-us per pixel of painting")
+    print(f"medians of {args.repeats}, one {BLOCK} px block, one core, {args.clock} clock; "
+          "core-us per pixel of painting" + (", first calls (numba compiles)" if args.compile else ""))
     header = "kernel".ljust(12) + "".join(f"{'s':>9}{'us/px':>9}" for _ in trees)
     print(header + ("      new/old" if len(trees) == 2 else ""))
     for name in (*KERNELS, "total"):
-        row = [sum(m.values()) if name == "total" else m[name] for m in medians.values()]
+        row = [sum(v for k, v in m.items() if k != "warp-read") if name == "total" else m[name]
+               for m in medians.values()]
         line = name.ljust(12) + "".join(f"{s:9.3f}{per_pixel_us(s):9.2f}" for s in row)
         print(line + (f"{row[1] / row[0]:13.2f}" if len(row) == 2 else ""))
     if args.checkouts:

@@ -233,3 +233,35 @@ def test_closed_form_3x3_eigen_and_solve_match_lapack():
     well = simple & (expected[:, 0] > 1e-3 * expected[:, 2])
     np.testing.assert_allclose(_solve3(S[well], b[well]), np.linalg.solve(S[well], b[well][..., None])[..., 0],
                                rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize("lamps", [(0,), (0, 180), (0, 0)], ids=["one", "opposite", "same"])
+def test_compiled_photometric_stereo_equals_numpy(lamps):
+    rng = np.random.default_rng(len(lamps))
+    shape = (29, 41)
+    tilt, azimuth = np.deg2rad(rng.uniform(0, 50, shape)), rng.uniform(0, 2 * np.pi, shape)
+    normal = np.stack([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)])
+    light = eq10_lights(lamps)
+    I, valid = render(normal, light, rng.uniform(0.1, 0.9, (len(lamps),) + shape))
+    I *= 1 + 0.01 * rng.standard_normal(I.shape)
+    valid &= rng.random(valid.shape) > 0.3  # drops: some pixels keep too few lights and are rejected
+    I[2, 0, 5, 7] = np.nan
+    valid[:, :, 0, :3] = False  # nothing at all
+    reference = photometric_stereo(I, valid, light, compiled=False)
+    got = photometric_stereo(I, valid, light)
+    rejected = np.isnan(reference[0][0])
+    assert rejected.any() and not rejected.all()
+    for g, r in zip(got, reference):
+        assert g.dtype == np.float32 and g.shape == r.shape
+        np.testing.assert_array_equal(np.isnan(g), np.isnan(r))
+        np.testing.assert_allclose(g, r, rtol=2e-7, atol=1e-7)
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64, np.int32])
+def test_luminance_is_the_einsum(dtype):
+    rng = np.random.default_rng(4)
+    aligned = (rng.uniform(0, 20, (8, 2, 3, 11, 7))).astype(dtype)
+    weights = rng.uniform(0.1, 0.5, (2, 3))
+    got = luminance(aligned, weights)
+    np.testing.assert_array_equal(got, np.einsum("dlc...,lc->dl...", aligned.astype(np.float64), weights))
+    assert got.dtype == np.float64 and got.shape == (8, 2, 11, 7)

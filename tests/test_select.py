@@ -179,3 +179,70 @@ def test_median_over_directions_is_nanmedian():
         expected = np.nanmedian(np.where(valid, values, np.nan), axis=0)
     np.testing.assert_array_equal(median_over_directions(values, valid), expected)
     assert np.isnan(expected[0, 0]) and expected[0, 1] == values[5, 0, 1]
+
+
+def _fit_inputs(shape=(23, 37), seed=5):
+    """One lamp's intensity (8, P), light (8, 3), usable (8, P) and limit (P,) of a spoiled scene."""
+    from paintscan_dask.kernels.selection import intensity_and_usable
+
+    light = lights((0.0, 180.0))
+    aligned, _, _ = scene(light, shape=shape, seed=seed)
+    aligned[3, 1, :, 2:6, 4:9] = np.nan  # uncovered: fewer usable observations, fewer trios
+    intensity, valid = intensity_and_usable(aligned)
+    limit = 8.0 * np.random.default_rng(seed).uniform(0.004, 0.03, intensity.shape[-1])
+    return intensity[:, 1], light[:, 1], valid[:, 1], limit
+
+
+def test_compiled_consensus_fit_equals_numpy():
+    from paintscan_dask.kernels.lambertian_fit import consensus_fit, consensus_fit_numba
+
+    intensity, light, valid, limit = _fit_inputs()
+    expected_valid, got_valid = valid.copy(), valid.copy()
+    rel, bright = consensus_fit(intensity, light, expected_valid, limit, min_kept=4)
+    got_rel, got_bright = consensus_fit_numba(intensity, light, got_valid, limit, min_kept=4)
+    assert (expected_valid != valid).any() and bright.any()
+    np.testing.assert_array_equal(got_valid, expected_valid)
+    np.testing.assert_array_equal(got_bright, bright)
+    np.testing.assert_allclose(got_rel, rel, rtol=1e-9, atol=1e-12)
+
+
+def test_compiled_fits_redo_in_numpy_what_rounding_could_decide(monkeypatch):
+    from paintscan_dask.kernels import lambertian_fit
+
+    intensity, light, valid, limit = _fit_inputs(shape=(9, 14), seed=6)
+    monkeypatch.setattr(lambertian_fit, "UNSURE", 10.0)  # every decision is "near": every pixel is redone
+    expected_valid, got_valid = valid.copy(), valid.copy()
+    rel, bright = lambertian_fit.consensus_fit(intensity, light, expected_valid, limit, min_kept=4)
+    got_rel, got_bright = lambertian_fit.consensus_fit_numba(intensity, light, got_valid, limit, min_kept=4)
+    np.testing.assert_array_equal(got_valid, expected_valid)
+    np.testing.assert_array_equal(got_rel, rel)
+    residual, kept = lambertian_fit.trimmed_residuals(intensity, light, valid, trim=2)
+    got_residual, got_kept = lambertian_fit.trimmed_residuals_numba(intensity, light, valid, trim=2)
+    np.testing.assert_array_equal(got_kept, kept)
+    np.testing.assert_array_equal(got_residual, residual)
+
+
+def test_compiled_trimmed_residuals_equal_numpy():
+    from paintscan_dask.kernels.lambertian_fit import trimmed_residuals, trimmed_residuals_numba
+
+    intensity, light, valid, _ = _fit_inputs(shape=(31, 17), seed=7)
+    residual, kept = trimmed_residuals(intensity, light, valid, trim=2)
+    got_residual, got_kept = trimmed_residuals_numba(intensity, light, valid, trim=2)
+    assert (kept != valid).any()
+    np.testing.assert_array_equal(got_kept, kept)
+    np.testing.assert_allclose(got_residual, residual, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
+def test_intensity_and_usable_is_nansum_and_usable(dtype):
+    from paintscan_dask.kernels.selection import intensity_and_usable, usable
+
+    rng = np.random.default_rng(2)
+    aligned = rng.uniform(0, 20, (8, 2, 3, 13, 19)).astype(dtype)
+    aligned[1, 0, 2, 3, 4], aligned[2, 1, 0, 5, 5] = np.nan, np.inf
+    saturated = rng.random((8, 2, 13, 19)) > 0.9
+    for sat in (None, saturated):
+        intensity, valid = intensity_and_usable(aligned, sat)
+        np.testing.assert_array_equal(intensity, np.nansum(aligned.astype(np.float64), axis=2).reshape(8, 2, -1))
+        np.testing.assert_array_equal(valid, usable(aligned, sat).reshape(8, 2, -1))
+        assert not valid[1, 0, 3 * 19 + 4] and not valid[2, 1, 5 * 19 + 5]

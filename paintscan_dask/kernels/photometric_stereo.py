@@ -339,7 +339,8 @@ def _cross_rows(S):
 def _ps_per_lamp(I, w, light, min_rcond, refine, cos_i, normal, albedo):
     """``_ps_batch`` with ``albedo_model="per_lamp"``, pixel by pixel: fills ``normal`` (3, P) and
     ``albedo`` (L, P) (NaN stays where rejected). Same equations (module notes), 3x3 algebra in
-    closed form; 5x faster than ``_ps_batch`` on a 512 px block."""
+    closed form: 1.26 -> 0.30 s against ``_ps_batch`` on the 2048 px archive's central 512 px block,
+    the same float32 outputs."""
     D, L, P = w.shape
     A = np.zeros((L, 3, 3))
     y = np.zeros((L, 3))

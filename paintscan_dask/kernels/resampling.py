@@ -23,7 +23,10 @@ KERNELS = {"linear": 1, "cubic": 3, "quintic": 5}
 
 Not ``cv2.warpAffine``: it rounds source positions to 1/32 px in fixed point, so its
 result depends on where a chunk starts (chunked != unchunked) and adds up to 1/64 px of
-position error."""
+position error. ``cv2.remap`` with float32 maps does the same: on a 512 px block of a 2048 px
+archive it differs from ``map_coordinates`` by up to 8.6e-4 (values 0-28) and by 7.6e-4
+between two block layouts (``map_coordinates``: 1.5e-11). ``"linear"`` runs the compiled
+``bilinear_planes``, the same arithmetic as ``map_coordinates(order=1)``."""
 SUPPORT_PX = {"linear": 1, "cubic": 12, "quintic": 16}
 """Margin (px) read around a window: the kernel's reach, or for the splines the decay of
 their prefilter (pole 0.27 for cubic: 0.27^12 < 1e-6), so that chunks agree to float32."""
@@ -52,7 +55,7 @@ def white_normalise(raw, white, signal):
     Returns
     -------
     (L, 3, h, w) float32, NaN where ``white <= 0``; the float32 arithmetic of
-    ``white_normalise_numpy`` in one compiled pass (5x faster on a 729 px window).
+    ``white_normalise_numpy`` in one compiled pass (27.5 -> 5.9 ms on a 2 x 3 x 729 x 729 window).
     """
     raw, white = np.asarray(raw), np.asarray(white)
     out = np.empty(np.broadcast_shapes(raw.shape, white.shape), np.float32)
@@ -174,8 +177,8 @@ def bilinear_planes(planes, matrix, out, finite=False):
     neighbours (indices clamped to the input), in float64, with ``v`` the ``np.nan_to_num`` of the
     input (``finite=True`` promises that there is nothing to replace). The same arithmetic, in the same
     order, as ``ndimage.map_coordinates(order=1, mode="nearest")``, whose result it reproduces bit for
-    bit (``tests/test_warp.py``), 6x faster on six 512 px planes: positions, weights and neighbours
-    are computed once for all planes.
+    bit (``tests/test_warp.py``): 131 -> 29 ms for six 512 px planes of a 45-degree direction, as
+    positions, weights and neighbours are computed once for all planes.
     """
     n, h, w = planes.shape
     rows, cols = out.shape[1], out.shape[2]
