@@ -290,14 +290,16 @@ def photometric_stereo(luminance, valid, light, *, albedo_model: str = "per_lamp
                          "(D, L, ...), (D, L, ...) and (D, L, 3)")
     D, L, *shape = I.shape
     P = int(np.prod(shape, dtype=np.int64))
-    w = (valid & np.isfinite(I)).reshape(D, L, P)
-    I = np.where(w, I.reshape(D, L, P), 0.0)
     normal = np.full((3, P), np.nan, dtype=np.float32)
     albedo = np.full((L, P), np.nan, dtype=np.float32)
     cos_i = light[..., 2].mean(axis=0)  # (L,)
     if albedo_model == "per_lamp" and compiled:
-        _ps_per_lamp(I, w, light, float(min_rcond), int(refine), cos_i, normal, albedo)
+        outer = (light[:, :, :, None] * light[:, :, None, :]).reshape(D, L, 9)
+        _ps_per_lamp(I.reshape(D, L, P), valid.reshape(D, L, P), light, outer, float(min_rcond), int(refine), cos_i,
+                     normal, albedo)
         return normal.reshape(3, *shape), albedo.reshape(L, *shape)
+    w = (valid & np.isfinite(I)).reshape(D, L, P)
+    I = np.where(w, I.reshape(D, L, P), 0.0)
     for start in range(0, P, _BATCH):
         sl = slice(start, min(start + _BATCH, P))
         n, a, ok = _ps_batch(I[:, :, sl], w[:, :, sl].astype(np.float64), light, albedo_model, min_rcond, refine)
@@ -336,12 +338,13 @@ def _cross_rows(S):
 
 
 @numba.njit(nogil=True, cache=True)
-def _ps_per_lamp(I, w, light, min_rcond, refine, cos_i, normal, albedo):
+def _ps_per_lamp(I, valid, light, outer, min_rcond, refine, cos_i, normal, albedo):
     """``_ps_batch`` with ``albedo_model="per_lamp"``, pixel by pixel: fills ``normal`` (3, P) and
-    ``albedo`` (L, P) (NaN stays where rejected). Same equations (module notes), 3x3 algebra in
+    ``albedo`` (L, P) (NaN stays where rejected); ``outer`` (D, L, 9) holds the ``l l^T``. Same
+    equations (module notes), an observation counting where ``valid`` and finite, 3x3 algebra in
     closed form: 1.26 -> 0.30 s against ``_ps_batch`` on the 2048 px archive's central 512 px block,
     the same float32 outputs."""
-    D, L, P = w.shape
+    D, L, P = valid.shape
     A = np.zeros((L, 3, 3))
     y = np.zeros((L, 3))
     s = np.zeros(L)
@@ -357,12 +360,12 @@ def _ps_per_lamp(I, w, light, min_rcond, refine, cos_i, normal, albedo):
         s[:] = 0.0
         for k in range(L):
             for j in range(D):
-                if w[j, k, p]:
-                    v = I[j, k, p]
+                v = I[j, k, p]
+                if valid[j, k, p] and np.isfinite(v):
                     for r in range(3):
                         y[k, r] += v * light[j, k, r]
                         for c in range(3):
-                            A[k, r, c] += light[j, k, r] * light[j, k, c]
+                            A[k, r, c] += outer[j, k, 3 * r + c]
                     s[k] += v * v
             lit[k] = s[k] > 0
             if not lit[k]:
@@ -431,7 +434,7 @@ def _ps_per_lamp(I, w, light, min_rcond, refine, cos_i, normal, albedo):
         reach = True
         for k in range(L):
             for j in range(D):
-                if w[j, k, p] and I[j, k, p] > 0:
+                if valid[j, k, p] and I[j, k, p] > 0 and np.isfinite(I[j, k, p]):
                     reach &= light[j, k, 0] * n[0] + light[j, k, 1] * n[1] + light[j, k, 2] * n[2] > 0
         if not reach:
             continue
