@@ -309,6 +309,11 @@ def photometric_stereo(luminance, valid, light, *, albedo_model: str = "per_lamp
     return normal.reshape(3, *shape), albedo.reshape(L, *shape)
 
 
+_RCOND_MARGIN = 1e-9
+"""Margin by which the compiled kernel's bounds on the eigenvalue ratios must clear ``min_rcond`` to
+skip the eigenvalues of ``G``: their closed form is exact to ~1e-16 of ``lambda_max``."""
+
+
 @numba.njit(nogil=True, cache=True)
 def _eigenvalues3_pixel(s00, s01, s02, s11, s12, s22):
     """``_eigenvalues3`` of one symmetric matrix (ascending)."""
@@ -326,15 +331,13 @@ def _eigenvalues3_pixel(s00, s01, s02, s11, s12, s22):
 
 
 @numba.njit(nogil=True, cache=True)
-def _cross_rows(S):
-    """Cofactor rows of the 3x3 ``S`` (``_cofactors``) as a (3, 3) array."""
-    cof = np.empty((3, 3))
+def _cross_rows(S, cof):
+    """Cofactor rows of the 3x3 ``S`` (``_cofactors``) into ``cof`` (3, 3)."""
     for i in range(3):
-        a, b = S[(i + 1) % 3], S[(i + 2) % 3]
-        cof[i, 0] = a[1] * b[2] - a[2] * b[1]
-        cof[i, 1] = a[2] * b[0] - a[0] * b[2]
-        cof[i, 2] = a[0] * b[1] - a[1] * b[0]
-    return cof
+        a, b = (i + 1) % 3, (i + 2) % 3
+        cof[i, 0] = S[a, 1] * S[b, 2] - S[a, 2] * S[b, 1]
+        cof[i, 1] = S[a, 2] * S[b, 0] - S[a, 0] * S[b, 2]
+        cof[i, 2] = S[a, 0] * S[b, 1] - S[a, 1] * S[b, 0]
 
 
 @numba.njit(nogil=True, cache=True)
@@ -351,6 +354,8 @@ def _ps_per_lamp(I, valid, light, outer, min_rcond, refine, cos_i, normal, albed
     lit = np.zeros(L, np.bool_)
     M = np.zeros((3, 3))
     B = np.zeros((3, 3))
+    cof = np.zeros((3, 3))
+    G = np.zeros((3, 3))
     n = np.zeros(3)
     b = np.zeros(3)
     a = np.zeros(L)
@@ -371,11 +376,20 @@ def _ps_per_lamp(I, valid, light, outer, min_rcond, refine, cos_i, normal, albed
             if not lit[k]:
                 A[k] = 0.0
                 y[k] = 0.0
-        g0, _, g2 = _eigenvalues3_pixel(A[:, 0, 0].sum(), A[:, 0, 1].sum(), A[:, 0, 2].sum(), A[:, 1, 1].sum(),
-                                        A[:, 1, 2].sum(), A[:, 2, 2].sum())
-        gmax = max(g2, 1e-300)
-        if not g0 / gmax >= min_rcond:
-            continue
+        G[:] = 0.0
+        for k in range(L):
+            for r in range(3):
+                for c in range(3):
+                    G[r, c] += A[k, r, c]
+        trace = G[0, 0] + G[1, 1] + G[2, 2]
+        det = (G[0, 0] * (G[1, 1] * G[2, 2] - G[1, 2] * G[1, 2]) - G[0, 1] * (G[0, 1] * G[2, 2] - G[1, 2] * G[0, 2])
+               + G[0, 2] * (G[0, 1] * G[1, 2] - G[1, 1] * G[0, 2]))
+        gmax = -1.0  # not computed: lambda_min / lambda_max >= 27 det / (4 trace^3) clears min_rcond
+        if not (trace > 0 and 6.75 * det / trace ** 3 >= min_rcond + _RCOND_MARGIN):
+            g0, _, g2 = _eigenvalues3_pixel(G[0, 0], G[0, 1], G[0, 2], G[1, 1], G[1, 2], G[2, 2])
+            gmax = max(g2, 1e-300)
+            if not g0 / gmax >= min_rcond:
+                continue
         M[:] = 0.0
         for k in range(L):
             if lit[k]:
@@ -383,11 +397,14 @@ def _ps_per_lamp(I, valid, light, outer, min_rcond, refine, cos_i, normal, albed
                     for c in range(3):
                         M[r, c] += A[k, r, c] - y[k, r] * y[k, c] / s[k]
         m0, m1, _ = _eigenvalues3_pixel(M[0, 0], M[0, 1], M[0, 2], M[1, 1], M[1, 2], M[2, 2])
-        if not m1 / gmax >= min_rcond:
+        if gmax < 0 and not m1 / trace >= min_rcond + _RCOND_MARGIN:  # lambda_max <= trace
+            _, _, g2 = _eigenvalues3_pixel(G[0, 0], G[0, 1], G[0, 2], G[1, 1], G[1, 2], G[2, 2])
+            gmax = max(g2, 1e-300)
+        if gmax > 0 and not m1 / gmax >= min_rcond:
             continue
         for r in range(3):
             M[r, r] -= m0
-        cof = _cross_rows(M)
+        _cross_rows(M, cof)
         best, longest = 0, -1.0
         for r in range(3):
             length = cof[r, 0] ** 2 + cof[r, 1] ** 2 + cof[r, 2] ** 2
@@ -422,7 +439,7 @@ def _ps_per_lamp(I, valid, light, outer, min_rcond, refine, cos_i, normal, albed
             ridge = 1e-12 * (B[0, 0] + B[1, 1] + B[2, 2]) + 1e-300
             for r in range(3):
                 B[r, r] += ridge
-            cof = _cross_rows(B)
+            _cross_rows(B, cof)
             det = B[0, 0] * cof[0, 0] + B[0, 1] * cof[0, 1] + B[0, 2] * cof[0, 2]
             for c in range(3):
                 n[c] = (cof[0, c] * b[0] + cof[1, c] * b[1] + cof[2, c] * b[2]) / det
