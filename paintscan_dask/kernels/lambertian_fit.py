@@ -243,16 +243,19 @@ def _near(a, b, tol):
 @numba.njit(nogil=True, cache=True)
 def _trio_consensus(intensity, usable, limit, light, trios, inverses, tol, keep, unsure):
     """``_best_consensus`` on the (D, P) columns into ``keep`` (D, P); flags in ``unsure`` the pixels
-    with a residual within ``tol`` of ``limit``. The fits through unusable or back-facing trios,
-    which cannot win, are skipped."""
+    with a residual within ``tol`` of ``limit``. Fits through unusable or back-facing trios, which
+    cannot win, are skipped, and so is the rest of a fit once its count cannot reach the best."""
     d, n_pixels = intensity.shape
     inliers = np.empty(d, np.bool_)
+    index = np.empty(d, np.int64)
     for p in range(n_pixels):
         lim = limit[p]
         total, used = 0.0, 0
         for j in range(d):
             total += intensity[j, p] if usable[j, p] else 0.0
-            used += usable[j, p]
+            if usable[j, p]:
+                index[used] = j
+                used += 1
         floor = 0.3 * total / max(used, 1)
         best_count, best_cost = -1, np.inf
         for t in range(trios.shape[0]):
@@ -265,17 +268,20 @@ def _trio_consensus(intensity, usable, limit, light, trios, inverses, tol, keep,
                 continue
             m0 = _dot3(inverses[t, 0, 0], inverses[t, 0, 1], inverses[t, 0, 2], v0, v1, v2)
             m1 = _dot3(inverses[t, 1, 0], inverses[t, 1, 1], inverses[t, 1, 2], v0, v1, v2)
-            count, cost = 0, 0.0
             for j in range(d):
                 inliers[j] = False
-                if usable[j, p]:
-                    pred = _dot3(light[j, 0], light[j, 1], light[j, 2], m0, m1, m2)
-                    e = (intensity[j, p] - pred) / np.maximum(pred, floor)
-                    unsure[p] |= _near(abs(e), lim, tol)
-                    if abs(e) <= lim:
-                        inliers[j] = True
-                        count += 1
-                        cost += e * e
+            count, cost = 0, 0.0
+            for q in range(used):
+                if count + used - q < best_count:
+                    break
+                j = index[q]
+                pred = _dot3(light[j, 0], light[j, 1], light[j, 2], m0, m1, m2)
+                e = (intensity[j, p] - pred) / np.maximum(pred, floor)
+                unsure[p] |= _near(abs(e), lim, tol)
+                if abs(e) <= lim:
+                    inliers[j] = True
+                    count += 1
+                    cost += e * e
             if count > best_count or (count == best_count and cost < best_cost):
                 best_count, best_cost = count, cost
                 for j in range(d):
