@@ -132,7 +132,7 @@ def consensus_fit_numba(intensity, light, valid, limit, *, min_kept):
     rounding. The least-squares fits sum in another order, so their residuals differ by float64
     rounding; where a decision could turn on that (a residual within ``UNSURE`` of ``limit``, a
     near tie in the top-up), the pixel is redone by ``consensus_fit`` itself. One lamp of the 2048 px
-    archive's central block (270,400 pixels, 46,592 in doubt): 0.70 -> 0.27 s, the same ``valid``.
+    archive's central block (270,400 pixels, 46,592 in doubt): 0.56 -> 0.22 s, the same ``valid``.
     """
     trios = np.array(list(itertools.combinations(range(len(light)), 3)), dtype=np.int64)
     solvable = np.array([abs(np.linalg.det(light[t])) >= 1e-6 for t in trios], dtype=bool)
