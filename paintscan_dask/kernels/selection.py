@@ -22,7 +22,7 @@ one of the tests of ``METHODS``:
     two highlights pull the first fit: the clean observations then look worst and go, and the
     highlights stay (on a 2048 px painting, seed 8513, the consensus gives a mean normal error of 1.56
     degrees against 1.80; ``docs/method.md``). It runs only where the least-squares fit leaves an
-    outlier: 1.6x the time of the backward test per block (``docs/performance.md``).
+    outlier, compiled (``lambertian_fit.consensus_fit_numba``).
 
     The scatter is local because the model error is: on smooth paint the residuals are the sensor noise
     (~0.7 %), but where the relief changes within a pixel each direction, rotated on the bed, resamples
@@ -62,7 +62,7 @@ def intensity_and_usable(aligned, saturated=None):
     d, n_lamp, n_channel = aligned.shape[:3]
     values = np.ascontiguousarray(aligned).reshape(d, n_lamp, n_channel, -1)
     if values.dtype not in (np.float32, np.float64):
-        values = values.astype(np.float32)
+        values = values.astype(np.float32 if values.dtype == np.float16 else np.float64)
     clipped = (np.zeros((d, n_lamp, 1), bool) if saturated is None
                else np.ascontiguousarray(saturated, dtype=bool).reshape(d, n_lamp, -1))
     intensity = np.empty((d, n_lamp, values.shape[-1]))
