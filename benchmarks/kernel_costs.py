@@ -67,8 +67,13 @@ def measure(archive: str, first_call: bool = False, clock: str = "wall") -> dict
     aligned = np.asarray(obs.aligned[(Ellipsis,) + block])
     valid = np.asarray(obs.valid[(Ellipsis,) + block])
     normal = np.asarray(group["normal"][(slice(None),) + block])
-    a_halo = np.asarray(group["aligned"][(Ellipsis,) + haloed])
-    s_halo = np.asarray(group["saturated"][(Ellipsis,) + haloed])
+    path, affines, signal, (n_dir, n_lamp, scan_rows, scan_cols) = warp._archive_inputs(archive)
+    if "aligned" in group:
+        a_halo = np.asarray(group["aligned"][(Ellipsis,) + haloed])
+        s_halo = np.asarray(group["saturated"][(Ellipsis,) + haloed])
+    else:  # the default workflow's archive: the observations were not stored
+        a_halo, s_halo = warp.warped_window(path, affines, signal, (scan_rows, scan_cols), *haloed)
+        a_halo = a_halo.astype(warp.DEFAULT_DTYPE)
     valid_attrs = dict(group["valid"].attrs)
     select_params = {k: valid_attrs[k] for k in ("threshold", "noise", "dark", "halo")}
     refl_attrs = dict(group["reflectance"].attrs)
@@ -81,7 +86,6 @@ def measure(archive: str, first_call: bool = False, clock: str = "wall") -> dict
     p, q = integration.gradients_from_normals(np.asarray(group["normal"][:, w0:w0 + WINDOW, w1:w1 + WINDOW]))
     scale = integration.residual_scale_um(p, q, pitch_mm=pitch)
 
-    path, affines, signal, (n_dir, n_lamp, scan_rows, scan_cols) = warp._archive_inputs(archive)
     warp_block = warp._block_function(path, affines, signal, (scan_rows, scan_cols), warp.DEFAULT_KERNEL,
                                       warp.DEFAULT_DTYPE, "warped")
     location = {None: {"array-location": [(0, n_dir), (0, n_lamp), (0, 4), (r0, r0 + BLOCK), (c0, c0 + BLOCK)]}}

@@ -70,7 +70,7 @@ def declare(archive, template: xr.Dataset, chunks: dict[str, tuple], packing: di
     ``template`` holds dask-backed data variables (never computed) and numpy
     coordinates (written now). ``chunks`` gives each variable's Zarr chunk
     shape. Variables already declared with the same shape keep their data and
-    progress (a resumed run); others are declared afresh. The coordinates are
+    progress (a resumed run; their attributes are made the template's); others are declared afresh. The coordinates are
     written every time: a run killed while declaring may have left one
     declared but never filled (it would read as fill values), and they are
     small. ``packing`` maps a variable to its CF packing (e.g. ``REFLECTANCE_PACKING``): the stage then
@@ -83,6 +83,10 @@ def declare(archive, template: xr.Dataset, chunks: dict[str, tuple], packing: di
         with _quiet():
             existing = {name: group[name].shape for name in group.array_keys()}
         keep = [n for n, v in template.data_vars.items() if existing.get(n) == v.shape]
+        for name in keep:  # a run killed between creating an array and writing its attributes left none
+            want = jsonable(template[name].attrs)
+            if any(group[name].attrs.get(k) != v for k, v in want.items()):
+                zarr.open_array(str(archive), path=name, mode="r+").attrs.update(want)
         template = template.drop_vars(keep)
         if not template.data_vars and not template.coords:
             return

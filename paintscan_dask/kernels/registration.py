@@ -107,8 +107,10 @@ def principal_projection(features, weight):
 
 
 def sift_features(image, mask=None):
-    """SIFT keypoints and descriptors of an 8-bit image (``cv2.SIFT``), where ``mask`` is non-zero."""
-    return cv2.SIFT_create().detectAndCompute(image, mask)
+    """SIFT keypoint positions (n, 2) float32 (x, y px) and descriptors (n, 128) of an 8-bit image
+    (``cv2.SIFT``), where ``mask`` is non-zero; plain arrays, so that they pickle to other processes."""
+    keypoints, descriptors = cv2.SIFT_create().detectAndCompute(image, mask)
+    return np.float32([k.pt for k in keypoints]).reshape(-1, 2), descriptors
 
 
 def sift_affine(ref_image, scan_image, ref_mask=None, scan_mask=None, *, ratio=0.75, ransac_px=2.0,
@@ -132,8 +134,8 @@ def sift_affine(ref_image, scan_image, ref_mask=None, scan_mask=None, *, ratio=0
     good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < ratio * p[1].distance]
     if len(good) < 6:
         raise RegistrationError(f"only {len(good)} SIFT matches pass the ratio test {ratio}")
-    src = np.float32([k1[m.queryIdx].pt for m in good])
-    dst = np.float32([k2[m.trainIdx].pt for m in good])
+    src = k1[[m.queryIdx for m in good]]
+    dst = k2[[m.trainIdx for m in good]]
     affine, inliers = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=ransac_px,
                                                   maxIters=10000, confidence=0.999, refineIters=20)
     if affine is None or inliers.sum() < 6:
