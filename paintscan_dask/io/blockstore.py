@@ -140,6 +140,18 @@ def _part_layout(source: da.Array, index: tuple) -> tuple[tuple, tuple]:
     return tuple(shape), tuple(chunks)
 
 
+def _compute_in_batches(todo: list, progress) -> int:
+    """Compute delayed block writes ``MAX_BLOCKS_PER_COMPUTE`` at a time (a small graph each); how many."""
+    for start in range(0, len(todo), MAX_BLOCKS_PER_COMPUTE):
+        batch = todo[start:start + MAX_BLOCKS_PER_COMPUTE]
+        if progress is None:
+            dask.compute(*batch)
+        else:
+            with progress():
+                dask.compute(*batch)
+    return len(todo)
+
+
 def store_blocks(source: da.Array, archive, name: str, *, progress=None) -> int:
     """Compute ``source`` into the declared archive variable ``name``, skipping finished blocks.
 
@@ -194,14 +206,7 @@ def store_parts(source: da.Array, archive, parts: dict, *, progress=None) -> int
                             meta=np.empty((0,) * source.ndim, dtype=bool))
     tasks = written.to_delayed()
     todo = [tasks[index] for index in zip(*np.nonzero(~done))]
-    for start in range(0, len(todo), MAX_BLOCKS_PER_COMPUTE):
-        batch = todo[start:start + MAX_BLOCKS_PER_COMPUTE]
-        if progress is None:
-            dask.compute(*batch)
-        else:
-            with progress():
-                dask.compute(*batch)
-    return len(todo)
+    return _compute_in_batches(todo, progress)
 
 
 def _write_window(compute, archive: str, ys: slice, xs: slice, index: tuple, y_axes: dict) -> bool:
@@ -242,11 +247,4 @@ def store_windows(compute, archive, y_axes: dict, spatial_chunks, *, progress=No
     todo = [dask.delayed(_write_window, pure=False)(shared, archive, slice(edges[0][i], edges[0][i + 1]),
                                                     slice(edges[1][j], edges[1][j + 1]), (i, j), dict(y_axes))
             for i, j in zip(*np.nonzero(~done))]
-    for start in range(0, len(todo), MAX_BLOCKS_PER_COMPUTE):
-        batch = todo[start:start + MAX_BLOCKS_PER_COMPUTE]
-        if progress is None:
-            dask.compute(*batch)
-        else:
-            with progress():
-                dask.compute(*batch)
-    return len(todo)
+    return _compute_in_batches(todo, progress)

@@ -19,6 +19,8 @@ from llvmlite import ir
 from numba.core import cgutils, types
 from numba.extending import intrinsic
 
+from paintscan_dask.kernels.resampling import finite_value
+
 
 def lambertian_residuals(intensity, light, valid):
     """Weighted least-squares ``m`` of ``I_j = m . l_j`` per pixel and the predictions.
@@ -189,17 +191,6 @@ def _dot3(a0, a1, a2, b0, b1, b2):
 
 
 @numba.njit(nogil=True, cache=True)
-def _nan_to_num(v):
-    if v != v:
-        return 0.0
-    if v == np.inf:
-        return 1.7976931348623157e308
-    if v == -np.inf:
-        return -1.7976931348623157e308
-    return v
-
-
-@numba.njit(nogil=True, cache=True)
 def _relative_residual_pixel(intensity, light, valid, p, out):
     """``relative_residual`` of pixel ``p`` (column of ``intensity`` and ``valid``) into ``out`` (D,)."""
     d = light.shape[0]
@@ -232,7 +223,7 @@ def _relative_residual_pixel(intensity, light, valid, p, out):
     floor = 0.3 * (total / max(count, 1))
     for j in range(d):
         pred = light[j, 0] * m0 + light[j, 1] * m1 + light[j, 2] * m2
-        out[j] = _nan_to_num((intensity[j, p] - pred) / np.maximum(pred, floor))
+        out[j] = finite_value((intensity[j, p] - pred) / np.maximum(pred, floor))
 
 
 @numba.njit(nogil=True, cache=True)

@@ -157,8 +157,8 @@ def resample_ndimage(values, matrix, shape, *, kernel=DEFAULT_KERNEL):
 
 
 @numba.njit(nogil=True, cache=True)
-def _finite(v):
-    """``np.nan_to_num`` of one float64."""
+def finite_value(v):
+    """``np.nan_to_num`` of one float64 (compiled, for the per-pixel loops)."""
     if v != v:
         return 0.0
     if v == np.inf:
@@ -197,7 +197,7 @@ def bilinear_planes(planes, matrix, out, finite=False):
             for p in range(n):
                 v00, v01, v10, v11 = planes[p, i0, j0], planes[p, i0, j1], planes[p, i1, j0], planes[p, i1, j1]
                 if not finite:
-                    v00, v01, v10, v11 = _finite(v00), _finite(v01), _finite(v10), _finite(v11)
+                    v00, v01, v10, v11 = finite_value(v00), finite_value(v01), finite_value(v10), finite_value(v11)
                 t = 0.0
                 t += v00 * wy0 * wx0
                 t += v01 * wy0 * wx1
