@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -51,9 +52,12 @@ def test_sigkill_during_every_stage_then_rerun_gives_the_uninterrupted_archive(t
     draw = random.Random(KILL_SEED)
     archive = tmp_path / "a.zarr"
     landed = {}
+    before = tmp_path / "before.zarr"
     for stage in load_workflow().stages:
         fraction = draw.uniform(*KILL_WINDOW)
         for _ in range(4):  # a run slower or faster than the measured one: kill earlier until it lands in STAGE
+            if archive.exists():
+                shutil.copytree(archive, before)
             victim = subprocess.Popen(full_run.command(archive))
             deadline = time.monotonic() + 120
             while _status(archive, stage) != "running" and victim.poll() is None and time.monotonic() < deadline:
@@ -61,11 +65,17 @@ def test_sigkill_during_every_stage_then_rerun_gives_the_uninterrupted_archive(t
             assert victim.poll() is None, f"the run ended before {stage} started"
             time.sleep(fraction * durations[stage])
             victim.send_signal(signal.SIGKILL)
-            assert victim.wait() == -signal.SIGKILL
-            _assert_refused(archive)
+            victim.wait()
             if _status(archive, stage) != "complete":
+                assert victim.returncode == -signal.SIGKILL
+                _assert_refused(archive)
                 landed[stage] = round(fraction * durations[stage], 2)
+                shutil.rmtree(before, ignore_errors=True)
                 break
+            # too late: the stage (or the whole run) finished first; try again from the same state, earlier
+            shutil.rmtree(archive)
+            if before.exists():
+                before.rename(archive)
             fraction /= 3
         else:
             pytest.fail(f"no kill landed in {stage} ({durations[stage]:.1f} s)")
