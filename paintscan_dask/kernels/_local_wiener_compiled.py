@@ -13,6 +13,18 @@ import numpy as np
 
 
 @numba.njit(nogil=True, cache=True)
+def _weighted_rows(out, index, weights, n, table, width):
+    """``out[:width] = sum_q weights[q] table[index[q], :width]`` over q < n, four rows at a time (the
+    caller pads index and weights, with weight 0, to whole groups of 4)."""
+    out[:] = 0.0
+    for q in range(0, n, 4):
+        j0, j1, j2, j3 = index[q], index[q + 1], index[q + 2], index[q + 3]
+        w0, w1, w2, w3 = weights[q], weights[q + 1], weights[q + 2], weights[q + 3]
+        for t in range(width):
+            out[t] += w0 * table[j0, t] + w1 * table[j1, t] + w2 * table[j2, t] + w3 * table[j3, t]
+
+
+@numba.njit(nogil=True, cache=True)
 def _nearest_listed(z, centres, neighbours, neighbour_dist, descent, cell, delta):
     """Nearest centre of each row of z, proved from the neighbour lists (compiled); True where unproved.
 
@@ -170,12 +182,7 @@ def _local_rows_kernel(r, noise, z, cell, delta, order, centres, U, bias, bound,
         for q in range(n, -(-n // 4) * 4):  # whole groups of 4 candidates (the padding weighs 0)
             index[q] = index[0]
             w[q] = 0.0
-        mom[:] = 0.0
-        for q in range(0, n, 4):
-            j0, j1, j2, j3 = index[q], index[q + 1], index[q + 2], index[q + 3]
-            w0, w1, w2, w3 = w[q], w[q + 1], w[q + 2], w[q + 3]
-            for t in range(width_mom):
-                mom[t] += w0 * Q[j0, t] + w1 * Q[j1, t] + w2 * Q[j2, t] + w3 * Q[j3, t]
+        _weighted_rows(mom, index, w, n, Q, width_mom)
         sc = blend / np.float64(mom[n_tri + b])
         # blend E_w[(mu + D)^T (mu + D)] + T^T (A_global + diag(noise)) T, in the whitened frame
         for e in range(b * b):
@@ -235,12 +242,7 @@ def _local_rows_kernel(r, noise, z, cell, delta, order, centres, U, bias, bound,
             coef[q] = sc * t * w[q]
         for q in range(n, -(-n // 4) * 4):
             coef[q] = 0.0
-        est[:] = 0.0
-        for q in range(0, n, 4):
-            j0, j1, j2, j3 = index[q], index[q + 1], index[q + 2], index[q + 3]
-            a0, a1, a2, a3 = coef[q], coef[q + 1], coef[q + 2], coef[q + 3]
-            for t in range(width_out):
-                est[t] += a0 * S[j0, t] + a1 * S[j1, t] + a2 * S[j2, t] + a3 * S[j3, t]
+        _weighted_rows(est, index, coef, n, S, width_out)
         for a in range(b):
             y_a = np.float32(y[a])
             for t in range(width_out):
