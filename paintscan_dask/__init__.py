@@ -2,6 +2,7 @@
 
 from importlib.metadata import PackageNotFoundError, version
 
+from paintscan_dask import accessor as _accessor  # registers ds.paintscan (xarray's accessor convention)
 from paintscan_dask.errors import ArchiveError, PaintscanError, ScanSetError
 
 try:

@@ -230,10 +230,18 @@ def catalog_entry(name: str, catalog=None) -> dict:
 
 
 def resolve(name_or_path, catalog=None) -> Path:
-    path = Path(name_or_path)
-    if path.exists() or os.sep in str(name_or_path) or str(name_or_path).endswith(".zarr"):
+    """The archive a path or a catalog name means: a Zarr store, or anything written as a path (with a
+    separator or ending in ``.zarr``), is taken as it is; any other name is looked up in the catalog, so a
+    folder of the same name that is no store (the demo's ``./demo``) does not hide the entry."""
+    path, text = Path(name_or_path), str(name_or_path)
+    if (path / "zarr.json").is_file() or os.sep in text or text.endswith(".zarr"):
         return path
-    entry = catalog_entry(str(name_or_path), catalog)
+    try:
+        entry = catalog_entry(text, catalog)
+    except ArchiveError as exc:
+        if path.exists():
+            raise ArchiveError(f"{path}: not an archive (no zarr.json in it), and {exc}") from None
+        raise
     if "archive" not in entry:
         raise ArchiveError(f"{name_or_path}: the catalog entry names no archive")
     return entry["archive"]
