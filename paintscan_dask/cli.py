@@ -20,12 +20,15 @@ log = logging.getLogger("paintscan")
 
 
 def _progress_factory():
-    """A dask progress bar per compute on a terminal; nothing when output is a file."""
+    """``stage -> context manager`` around each of a stage's computations: dask's progress bar on a
+    terminal, a log line every ten seconds or so (percent done, time left) when output goes to a file."""
     if not sys.stderr.isatty():
-        return None
+        from paintscan_dask.progress import LogProgress
+
+        return lambda stage: LogProgress(stage, log)
     from dask.diagnostics import ProgressBar
 
-    return lambda: ProgressBar(out=sys.stderr, minimum=1.0)
+    return lambda stage: ProgressBar(out=sys.stderr, minimum=1.0)
 
 
 def _scan_size(text: str):

@@ -381,7 +381,7 @@ def _run_stage(step: Step, scanset: ScanSet, archive: Path, progress) -> None:
             identity=step.identity, inputs=step.inputs, error=None)
     start = time.perf_counter()
     try:
-        stage.function(scanset, archive, progress=progress, **step.params)
+        stage.function(scanset, archive, progress=progress and (lambda: progress(step.stage)), **step.params)
     except KeyboardInterrupt:
         _record(archive, step.stage, status="interrupted")
         raise
@@ -406,7 +406,8 @@ def run(scanset_path, archive, *, workflow: Workflow | None = None, stages=None,
     reads them, unfinished ones resume from their finished blocks (``plan``). The archive is
     marked complete only when every stage of the workflow has finished. ``stages`` limits the
     run to some of the workflow's stages; ``redo_from`` reruns that stage and all later ones.
-    Computes on the current dask scheduler (see ``scheduler``).
+    Computes on the current dask scheduler (see ``scheduler``). ``progress``, if given, maps a stage's
+    name to a context manager put around each of its dask computations (a progress bar, ``LogProgress``).
 
     Raises
     ------

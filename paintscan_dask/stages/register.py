@@ -7,6 +7,7 @@ full-resolution scan is never loaded whole); ``run`` stores the result.
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import dask
@@ -131,7 +132,7 @@ def default_tile_px(rows: int, cols: int, max_tiles_per_side: int) -> int:
 
 
 def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None, max_tiles_per_side=16,
-                     model="affine", ratio=0.75, dark=0.02, passes=2, min_coverage=0.3):
+                     model="affine", ratio=0.75, dark=0.02, passes=2, min_coverage=0.3, progress=None):
     """Register every direction of an archive's ``raw`` to the reference direction.
 
     Coarse: ``sift_affine`` on block-averaged chromaticity images. Fine: ``lk_translation`` of
@@ -160,6 +161,8 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None
         Fine-alignment passes.
     min_coverage : float
         Share of usable pixels a reference tile needs.
+    progress : callable, optional
+        A context manager factory wrapped around the computation of the directions (a progress bar).
 
     Returns
     -------
@@ -245,7 +248,8 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None
         rms = float(np.sqrt(np.mean(resid[inliers] ** 2)))
         return affine, coarse, rms, int(inliers.sum())
 
-    results = dask.compute(*[dask.delayed(one)(j) for j in range(src.n_dir)])
+    with progress() if progress else contextlib.nullcontext():
+        results = dask.compute(*[dask.delayed(one)(j) for j in range(src.n_dir)])
     affine = np.stack([r[0] for r in results])
     return {"affine": affine, "coarse": np.stack([r[1] for r in results]),
             "rotation_deg": np.array([affine_rotation_deg(a) for a in affine]),
@@ -262,7 +266,7 @@ def run(scanset, archive, *, progress=None, sift_size: int = 1024, tile_px: int 
     reference_index = list(scanset.directions_deg).index(scanset.reference_direction)
     result = register_archive(archive, reference_index=reference_index, sift_size=sift_size, tile_px=tile_px,
                               max_tiles_per_side=max_tiles_per_side, model=model, ratio=ratio, dark=dark,
-                              passes=passes)
+                              passes=passes, progress=progress)
     light = light_vectors(scanset.lamps, result["rotation_deg"])
     ds = xr.Dataset(
         {
