@@ -102,6 +102,19 @@ def _report(args) -> None:
     log.info("report written to %s", write_report(args.archive, args.output, truth=args.truth))
 
 
+def _holdout(args) -> None:
+    from paintscan_dask.evaluation.holdout import run_holdout
+    from paintscan_dask.io.archive import open_archive, resolve
+
+    open_archive(args.archive)  # refuses an unfinished archive before the long run
+    for score in run_holdout(args.scanset, resolve(args.archive), args.direction, args.output,
+                             progress=_progress_factory()):
+        log.info("direction %g, lamp %s: median relative error %.1f %% (90th percentile %.1f %%, median signed "
+                 "%+.1f %%) over %d observations", score.direction, score.lamp, 100 * score.median_relative_error,
+                 100 * score.p90_relative_error, 100 * score.median_signed_error, score.observations)
+    log.info("held-out run and scores written to %s", args.output)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="paintscan", description=(
         "Spectral reflectance, surface normals and height of paintings scanned on a six-band flatbed scanner."))
@@ -163,6 +176,18 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("-o", "--output", default="report.html", help="HTML file to write (default: report.html)")
     report.add_argument("--truth", help="ground truth (default: the scan set's truth.zarr, if any)")
     report.set_defaults(func=_report)
+
+    holdout = commands.add_parser(
+        "holdout", help="predict one direction's scans from a run without it, and compare",
+        description="Run the scan set again without one direction, predict that direction's scans from the "
+                    "estimates (reflectance, normals) and compare them with the scans: median relative error "
+                    "per lamp, written to OUT/holdout.json (docs/method.md).")
+    holdout.add_argument("scanset", help="scan-set folder (holding scanset.yaml)")
+    holdout.add_argument("archive", help="the finished archive of the whole scan set (path or catalog name)")
+    holdout.add_argument("--direction", type=float, required=True, help="the direction to hold out (degrees)")
+    holdout.add_argument("-o", "--output", required=True,
+                         help="folder for the held-out scan set (hard links), its archive and holdout.json")
+    holdout.set_defaults(func=_holdout)
 
     demo = commands.add_parser("demo", help="simulate a small painting and run everything on it",
                                description="Simulate a small painting and run every stage on it.")

@@ -12,7 +12,7 @@ import tifffile
 
 from paintscan_dask import open_archive
 
-COMMANDS = ["simulate", "ingest", "run", "report", "demo"]
+COMMANDS = ["simulate", "ingest", "run", "report", "holdout", "demo"]
 
 
 def paintscan(*args, cwd=None):
