@@ -99,6 +99,19 @@ def _report(args) -> None:
     log.info("report written to %s", write_report(args.archive, args.output, truth=args.truth))
 
 
+def _export(args) -> None:
+    from paintscan_dask.exports import export
+    from paintscan_dask.io.archive import open_archive
+    from paintscan_dask.products import parse_region
+
+    region = parse_region(args.region) if args.region is not None else None
+    options = {name: value for name, value in (("y_up", args.y_up), ("illuminant", args.illuminant),
+                                               ("vertex_colour", args.vertex_colour)) if value}
+    written = export(open_archive(args.archive), args.what, args.output, region_mm=region, scale=args.scale,
+                     **options)
+    log.info("%s written to %s", args.what, written)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="paintscan", description=(
         "Spectral reflectance, surface normals and height of paintings scanned on a six-band flatbed scanner."))
@@ -160,6 +173,20 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("-o", "--output", default="report.html", help="HTML file to write (default: report.html)")
     report.add_argument("--truth", help="ground truth (default: the scan set's truth.zarr, if any)")
     report.set_defaults(func=_report)
+
+    exp = commands.add_parser("export", help="write normals, height, colour, a mesh or the reflectance to a file",
+                              description="Write one product of an archive to a file other software reads "
+                                          "(docs/exports.md); the file name's suffix chooses the format.")
+    exp.add_argument("archive", help="archive (path or catalog name)")
+    exp.add_argument("what", metavar="WHAT",
+                     help="normals (.png, .tif), height (.tif), colour (.tif), mesh (.ply) or reflectance (.tif, .hdr)")
+    exp.add_argument("-o", "--output", required=True, metavar="FILE", help="file to write")
+    exp.add_argument("--region", metavar="X0,Y0,X1,Y1", help="only the pixels in this rectangle (mm)")
+    exp.add_argument("--scale", type=int, default=1, metavar="N", help="means over N x N px blocks (default 1)")
+    exp.add_argument("--y-up", action="store_true", help="normals: y up the image (RTI / Relight viewers)")
+    exp.add_argument("--illuminant", help="colour, mesh: CIE illuminant of the sRGB rendering (default D65)")
+    exp.add_argument("--vertex-colour", action="store_true", help="mesh: an 8-bit sRGB colour per vertex")
+    exp.set_defaults(func=_export)
 
     demo = commands.add_parser("demo", help="simulate a small painting and run everything on it",
                                description="Simulate a small painting and run every stage on it.")
