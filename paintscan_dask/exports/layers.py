@@ -30,7 +30,7 @@ def _codes(values, top: int, missing: int = 0):
     """Values in [0, 1] -> rounded integer codes 0..``top`` (uint16 or uint8 by ``top``), ``missing``
     where NaN."""
     dtype = np.uint8 if top <= 255 else np.uint16
-    codes = np.round(np.clip(values.astype(np.float64), 0.0, 1.0) * top)
+    codes = (values.astype(np.float64).clip(0.0, 1.0) * top).round()  # methods: np.clip would compute it
     return xr.where(np.isnan(values), missing, codes).astype(dtype)
 
 
