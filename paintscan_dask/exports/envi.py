@@ -44,6 +44,7 @@ def write_bsq(path, cube) -> None:
         os.ftruncate(fd, rows * cols * bands * 4)
         for (r0, c0), block in blocks(cube):
             planes = np.ascontiguousarray(np.moveaxis(block, -1, 0), dtype="<f4")
+            del block  # hold one block, not two, while the next one is computed
             for band, plane in enumerate(planes):
                 offset = 4 * ((band * rows + r0) * cols + c0)
                 if plane.shape[1] == cols:  # whole rows: one contiguous run
@@ -51,5 +52,6 @@ def write_bsq(path, cube) -> None:
                     continue
                 for i, row in enumerate(plane):
                     os.pwrite(fd, row.tobytes(), offset + 4 * i * cols)
+            del planes, plane
     finally:
         os.close(fd)

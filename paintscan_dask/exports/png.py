@@ -46,6 +46,7 @@ def write_png16(path, strips, *, height: int, width: int, text: dict, pixel_size
         compressor = zlib.compressobj(ZLIB_LEVEL)
         for rows in strips:
             data = compressor.compress(_scanlines(rows))
+            del rows  # hold one strip, not two, while the next one is computed
             if data:
                 _chunk(file, b"IDAT", data)
         _chunk(file, b"IDAT", compressor.flush())
