@@ -181,6 +181,7 @@ def test_reflectance_tiff_is_the_cube_exactly_with_its_wavelengths(ds, tmp_path)
     assert [float(item.text) * 1000 for item in items] == pytest.approx(ds.wavelength.values.tolist())
 
 
+@pytest.mark.filterwarnings("ignore:Image data contains NaN values")  # Spectral Python's note; NaN is meant
 def test_reflectance_envi_of_a_region_is_xarrays_sel_exactly(ds, tmp_path):
     region = (2.0, 1.0, 11.0, 6.5)
     path = export(ds, "reflectance", tmp_path / "cube.img", region_mm=region)
@@ -202,6 +203,8 @@ def test_bad_exports_are_refused_in_one_line(ds, full_run, tmp_path):
         export(ds, "colour", tmp_path / "c.tif", y_up=True)
     with pytest.raises(PaintscanError, match="scale"):
         export(ds, "height", tmp_path / "h.tif", scale=0)
+    with pytest.raises(PaintscanError, match="has no normal"):
+        export(ds.drop_vars("normal"), "normals", tmp_path / "n.png")
     assert list(tmp_path.iterdir()) == []  # nothing half-written
     result = subprocess.run(paintscan_command("export", full_run.archive, "normal", "-o", tmp_path / "n.png"),
                             capture_output=True, text=True)

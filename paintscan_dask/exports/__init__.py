@@ -20,13 +20,14 @@ from paintscan_dask.exports.envi import write_bsq, write_header
 from paintscan_dask.exports.ply import write_ply_mesh
 from paintscan_dask.exports.png import write_png16
 from paintscan_dask.exports.tiff import gdal_band_metadata, gdal_nodata_nan, srgb_icc_profile, write_tiff
+from paintscan_dask.model import colour as cie
 from paintscan_dask.parameters import check_choice
 
 TIFF, PNG, PLY, ENVI = (".tif", ".tiff"), (".png",), (".ply",), (".hdr", ".img")
 SUFFIXES = {"normals": PNG + TIFF, "height": TIFF, "colour": TIFF, "mesh": PLY, "reflectance": TIFF + ENVI}
 """The file suffixes each export is written as; the suffix of the file name chooses the format."""
-OPTIONS = {"normals": {"y_up": False}, "height": {}, "colour": {"illuminant": "D65"},
-           "mesh": {"vertex_colour": False, "illuminant": "D65"}, "reflectance": {}}
+OPTIONS = {"normals": {"y_up": False}, "height": {}, "colour": {"illuminant": cie.ILLUMINANT},
+           "mesh": {"vertex_colour": False, "illuminant": cie.ILLUMINANT}, "reflectance": {}}
 """The keyword options of each export, with their defaults."""
 
 

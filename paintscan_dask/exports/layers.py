@@ -12,6 +12,7 @@ import numpy as np
 import xarray as xr
 
 from paintscan_dask import __version__, products
+from paintscan_dask.errors import PaintscanError
 from paintscan_dask.model import colour as cie
 
 CODE_MAX = 65535
@@ -22,7 +23,11 @@ no unit normal is, so a reader can tell a missing normal from a real one (a flat
 
 def grid(ds, names, region_mm=None, scale: int = 1) -> xr.Dataset:
     """The variables ``names`` of ``ds`` on the export grid: the pixels in ``region_mm``, averaged over
-    ``scale`` x ``scale`` px blocks."""
+    ``scale`` x ``scale`` px blocks. An archive without them (an ``ingest`` workflow's) is refused."""
+    missing = [name for name in names if name not in ds]
+    if missing:
+        raise PaintscanError(f"the archive has no {', '.join(missing)}: run the workflow that makes it "
+                             "(docs/workflows.md) before exporting it")
     return products.area_mean(products.select_region(ds[list(names)], region_mm), scale)
 
 
