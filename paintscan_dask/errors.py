@@ -41,3 +41,7 @@ class InternalError(Exception):
         self.stage, self.log_path = stage, str(log_path)
         super().__init__(f"stage {stage} failed on a bug in paintscan ({type(cause).__name__}: {cause}); "
                          f"the traceback is in {self.log_path}; please report it with that file")
+
+
+class ChartError(PaintscanError):
+    """A test-chart scan in which the chart (a slanted edge, a checkerboard) cannot be found or measured."""
