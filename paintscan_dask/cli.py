@@ -115,6 +115,79 @@ def _holdout(args) -> None:
     log.info("held-out run and scores written to %s", args.output)
 
 
+def _corner_count(text: str) -> tuple[int, int]:
+    try:
+        columns, rows = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give COLUMNSxROWS of inner corners, e.g. 23x17") from None
+    return columns, rows
+
+
+def _window(text: str) -> tuple[int, int, int, int]:
+    try:
+        (r0, r1), (c0, c1) = ((int(v) for v in part.split(":")) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give ROW0:ROW1,COL0:COL1, e.g. 100:400,50:300") from None
+    return r0, r1, c0, c1
+
+
+def _simulate_charts(args) -> None:
+    from paintscan_dask.simulate.charts import name_charts_in_scanset, simulate_charts
+
+    out = Path(args.out)
+    into_scanset = (out / "scanset.yaml").is_file()
+    if into_scanset:
+        name_charts_in_scanset(out, corners=args.corners, write=False)
+    truth = simulate_charts(out / "charts" if into_scanset else out, edge_shape=args.edge_size,
+                            board_shape=args.board_size, sigma_px=args.sigma, angle_deg=args.angle,
+                            corners=args.corners, square_px=args.square, rotation_deg=args.rotation,
+                            k1=args.k1, k2=args.k2, seed=args.seed, dpi=args.dpi)
+    if into_scanset:
+        name_charts_in_scanset(out, corners=args.corners)
+    log.info("charts written to %s%s: analytic MTF50 %.4f, MTF10 %.4f cycles/px", out / "charts" if into_scanset
+             else out, " and named in its scanset.yaml" if into_scanset else "", truth["mtf50_cy_px"],
+             truth["mtf10_cy_px"])
+
+
+def _system(args) -> None:
+    import json
+
+    from paintscan_dask.errors import PaintscanError
+    from paintscan_dask.system import measure_distortion, measure_resolution, system_rows
+
+    path = Path(args.chart_scan)
+    if path.is_dir() or path.suffix in (".yaml", ".yml"):
+        rows = system_rows(path, figures=args.figures)
+        if all(value is None for value in rows.values()):
+            raise PaintscanError(f"{path}: the scan set names no charts (docs/scanset.md)")
+        lines = [f"{key}: {value}" for key, value in rows.items()]
+    else:
+        if args.chart is None:
+            raise PaintscanError(f"{path}: say which chart it is with --chart slanted-edge or --chart checkerboard")
+        if args.chart == "slanted-edge":
+            result = measure_resolution(path, picture_height_mm=args.picture_height_mm, dpi=args.dpi,
+                                        pixel_pitch_mm=args.pixel_pitch_mm, channel=args.channel, roi=args.roi)
+            rows = {"mtf50_cy_px": result.mtf50_cy_px, "mtf10_cy_px": result.mtf10_cy_px,
+                    "limiting_resolution_lw_ph": result.limiting_lw_ph, "picture_height_mm": result.picture_height_mm,
+                    "pixel_pitch_mm": result.pixel_pitch_mm, "edge_angle_deg": result.sfr.angle_deg}
+        else:
+            result = measure_distortion(path, corners=args.corners, channel=args.channel, fit=args.fit)
+            rows = {"distortion_mean_px": result.mean_px, "distortion_max_px": result.max_px}
+        if args.figures is not None:
+            from paintscan_dask.system.figures import distortion_figure, mtf_figure
+
+            Path(args.figures).mkdir(parents=True, exist_ok=True)
+            figure = mtf_figure if args.chart == "slanted-edge" else distortion_figure
+            name = "system_mtf.png" if args.chart == "slanted-edge" else "system_distortion.png"
+            rows["figure"] = figure(result, Path(args.figures) / name)
+        lines = [result.summary()]
+    for line in lines:
+        print(line)
+    if args.json is not None:
+        Path(args.json).write_text(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in rows.items()},
+                                              indent=1) + "\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="paintscan", description=(
         "Spectral reflectance, surface normals and height of paintings scanned on a six-band flatbed scanner."))
@@ -188,6 +261,49 @@ def build_parser() -> argparse.ArgumentParser:
     holdout.add_argument("-o", "--output", required=True,
                          help="folder for the held-out scan set (hard links), its archive and holdout.json")
     holdout.set_defaults(func=_holdout)
+
+    charts = commands.add_parser("simulate-charts", help="write simulated scans of a slanted edge and a checkerboard",
+                                 description="Write simulated scans of a slanted-edge chart and a checkerboard "
+                                             "(16-bit RGB TIFFs) through a Gaussian PSF, with truth.json; into "
+                                             "OUT/charts/ and named in OUT/scanset.yaml when OUT is a scan set.")
+    charts.add_argument("out", help="folder to write the charts into (or a scan-set folder)")
+    charts.add_argument("--sigma", type=float, default=1.0, help="Gaussian PSF sigma in px (default 1)")
+    charts.add_argument("--angle", type=float, default=5.0, help="edge angle off the columns, degrees (default 5)")
+    charts.add_argument("--edge-size", type=_scan_size, default=(400, 300), metavar="ROWSxCOLS",
+                        help="slanted-edge chart size (default 400x300)")
+    charts.add_argument("--corners", type=_corner_count, default=(23, 17), metavar="COLSxROWS",
+                        help="inner corners of the checkerboard (default 23x17)")
+    charts.add_argument("--square", type=float, default=16.0, help="checkerboard square side, px (default 16)")
+    charts.add_argument("--board-size", type=_scan_size, metavar="ROWSxCOLS",
+                        help="checkerboard chart size (default: the board plus 1.5 squares a side)")
+    charts.add_argument("--rotation", type=float, default=1.0, help="turn of the board, degrees (default 1)")
+    charts.add_argument("--k1", type=float, default=0.0, help="radial distortion k1 (Brown; default 0: a scanner)")
+    charts.add_argument("--k2", type=float, default=0.0, help="radial distortion k2 (default 0)")
+    charts.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    charts.add_argument("--dpi", type=float, default=600.0, help="resolution written in the TIFFs (default 600)")
+    charts.set_defaults(func=_simulate_charts)
+
+    system = commands.add_parser("system", help="resolution (slanted edge) and distortion (checkerboard) of chart scans",
+                                 description="Measure a chart scan: the e-SFR of a slanted edge (MTF50, and the "
+                                             "limiting resolution at MTF 10 %% in LW/PH) or the corner shifts of a "
+                                             "checkerboard from the fitted ideal grid; or both, from the charts a "
+                                             "scan set names. docs/system.md")
+    system.add_argument("chart_scan", metavar="CHART_SCAN", help="a 16-bit RGB TIFF, or a scan-set folder naming charts")
+    system.add_argument("--chart", choices=["slanted-edge", "checkerboard"], help="what the TIFF shows")
+    system.add_argument("--picture-height-mm", type=float, default=200.0,
+                        help="picture height of LW/PH (default 200, the paper's)")
+    pitch = system.add_mutually_exclusive_group()
+    pitch.add_argument("--dpi", type=float, help="scan resolution (default: the TIFF's resolution tag)")
+    pitch.add_argument("--pixel-pitch-mm", type=float, help="pixel pitch in mm (instead of --dpi)")
+    system.add_argument("--roi", type=_window, metavar="ROW0:ROW1,COL0:COL1", help="the window holding the edge")
+    system.add_argument("--corners", type=_corner_count, default=(23, 17), metavar="COLSxROWS",
+                        help="inner corners of the checkerboard (default 23x17)")
+    system.add_argument("--fit", choices=["homography", "affine"], default="homography",
+                        help="the ideal grid fitted to the corners (default homography)")
+    system.add_argument("--channel", choices=["R", "G", "B"], default="G", help="channel measured (default G)")
+    system.add_argument("--figures", metavar="DIR", help="write the MTF plot or the Fig. 6 plot (PNG) here")
+    system.add_argument("--json", metavar="FILE", help="write the figures as JSON")
+    system.set_defaults(func=_system)
 
     demo = commands.add_parser("demo", help="simulate a small painting and run everything on it",
                                description="Simulate a small painting and run every stage on it.")

@@ -24,10 +24,22 @@ MM_PER_INCH = 25.4
 
 _REQUIRED = ("painting", "directions_deg", "lamps", "scans", "white", "white_reflectance", "responses")
 _OPTIONAL = ("pixel_pitch_mm", "dpi", "reference_direction", "reflectance_prior", "laser_heights",
-             "spectro_points", "spectro_radius_mm", "truth")
+             "spectro_points", "spectro_radius_mm", "truth", "charts")
 DEFAULT_SPECTRO_RADIUS_MM = 0.5
 MIN_DIRECTIONS = 3
 """Three lights not in one plane fix a normal (Eq. 9); directions are the lights' azimuths."""
+CHART_KEYS = ("slanted_edge", "slanted_edge_roi", "picture_height_mm", "checkerboard", "checkerboard_corners")
+
+
+@dataclass(frozen=True)
+class Charts:
+    """Scans of test charts (docs/system.md), checked as 16-bit RGB TIFFs; None where not given."""
+
+    slanted_edge: ScanInfo | None = None
+    slanted_edge_roi: tuple[int, int, int, int] | None = None  # row0, row1, col0, col1
+    picture_height_mm: float | None = None
+    checkerboard: ScanInfo | None = None
+    checkerboard_corners: tuple[int, int] | None = None  # inner corners: columns, rows
 
 
 @dataclass(frozen=True)
@@ -58,6 +70,7 @@ class ScanSet:
     spectro_radius_mm: float = DEFAULT_SPECTRO_RADIUS_MM  # radius of the spectrophotometer's spot
     truth: Path | None = None
     config: dict = field(default_factory=dict)
+    charts: Charts | None = None
 
     @property
     def lamp_names(self) -> tuple[str, ...]:
@@ -140,13 +153,14 @@ def load_scanset(path) -> ScanSet:
         raise ScanSetError(where, "spectro_radius_mm must be positive")
     if config.get("truth") is not None:
         truth = _inside(root, config["truth"], "truth", where, must_exist=False)
+    charts = _charts(root, config["charts"], where) if config.get("charts") is not None else None
 
     return ScanSet(
         root=root, painting=str(config["painting"]), pixel_pitch_mm=pitch,
         directions_deg=tuple(directions), reference_direction=reference, lamps=tuple(lamps),
         scans=scans, whites=whites, white_reflectance=white_reflectance, responses=responses,
         prior=prior, laser=laser, spectro_xy_mm=spectro_xy, spectro=spectro, spectro_radius_mm=spectro_radius,
-        truth=truth, config=config,
+        truth=truth, config=config, charts=charts,
     )
 
 
@@ -267,6 +281,49 @@ def _inside(root: Path, relative, key: str, where: Path, *, must_exist: bool = T
     if must_exist and not path.is_file():
         raise ScanSetError(root / relative, f"no such file (named by {key} in {where.name})")
     return path
+
+
+def _charts(root: Path, value, where: Path) -> Charts:
+    """The ``charts`` mapping: chart scans (any shape of their own) and how to measure them."""
+    if not isinstance(value, dict):
+        raise ScanSetError(where, f"charts must map {', '.join(CHART_KEYS)} to values")
+    unknown = sorted(set(value) - set(CHART_KEYS))
+    if unknown:
+        raise ScanSetError(where, f"charts: unknown key(s): {', '.join(map(str, unknown))}; valid keys: "
+                                  f"{', '.join(CHART_KEYS)}")
+    if value.get("slanted_edge") is None and value.get("checkerboard") is None:
+        raise ScanSetError(where, "charts must name a slanted_edge or a checkerboard scan (or both)")
+    scans = {key: inspect_scan(_inside(root, value[key], f"charts: {key}", where)) if value.get(key) is not None
+             else None for key in ("slanted_edge", "checkerboard")}
+    height = value.get("picture_height_mm")
+    if height is not None:
+        height = _number(height, "charts: picture_height_mm", where)
+        if not height > 0:
+            raise ScanSetError(where, "charts: picture_height_mm must be positive")
+    roi = _integers(value.get("slanted_edge_roi"), 4, "charts: slanted_edge_roi", where)
+    if roi is not None:
+        edge = scans["slanted_edge"]
+        if edge is None:
+            raise ScanSetError(where, "charts: slanted_edge_roi needs a slanted_edge scan")
+        r0, r1, c0, c1 = roi
+        if not (0 <= r0 < r1 <= edge.rows and 0 <= c0 < c1 <= edge.cols):
+            raise ScanSetError(where, f"charts: slanted_edge_roi {list(roi)} is not a window [row0, row1, col0, "
+                                      f"col1] inside the {edge.rows} x {edge.cols} px of {edge.path.name}")
+    corners = _integers(value.get("checkerboard_corners"), 2, "charts: checkerboard_corners", where)
+    if corners is not None and min(corners) < 3:
+        raise ScanSetError(where, "charts: checkerboard_corners must count at least 3 x 3 inner corners")
+    return Charts(slanted_edge=scans["slanted_edge"], slanted_edge_roi=roi, picture_height_mm=height,
+                  checkerboard=scans["checkerboard"], checkerboard_corners=corners)
+
+
+def _integers(value, count: int, key: str, where: Path) -> tuple[int, ...] | None:
+    """A list of ``count`` whole numbers as a tuple, None if absent."""
+    if value is None:
+        return None
+    if (not isinstance(value, list) or len(value) != count
+            or any(isinstance(v, bool) or not isinstance(v, int) for v in value)):
+        raise ScanSetError(where, f"{key} must be a list of {count} whole numbers, got {_shown(value)}")
+    return tuple(value)
 
 
 def _check_same_shape(infos: list[ScanInfo]) -> None:

@@ -21,6 +21,7 @@ from scipy import optimize, special
 
 from paintscan_dask.errors import PaintscanError
 from paintscan_dask.simulate.scanner import WHITE_DN, WHITE_REFLECTANCE, Scanner
+from paintscan_dask.system.distortion import CORNERS
 
 EDGE_ANGLE_DEG = 5.0
 """ISO 12233:2017 asks for an edge a few degrees off the pixel columns; 5 degrees is its usual choice."""
@@ -28,8 +29,6 @@ EDGE_DARK, EDGE_LIGHT = 0.2, 0.8
 """Reflectance factors on either side of the edge: the 4:1 low-contrast edge of ISO 12233:2017."""
 BOARD_DARK, BOARD_LIGHT = 0.05, 0.85
 """Reflectance factors of a printed checkerboard's black and white squares."""
-CORNERS = (23, 17)
-"""Inner corners (columns, rows) of the paper's checkerboard (Fig. 6)."""
 SUPERSAMPLING = 4
 """Checkerboard samples per pixel side: the square aperture as a 4 x 4 mean."""
 TILE = 512
@@ -279,3 +278,31 @@ def _check_distortion(shape, k1, k2):
     rho = np.linspace(0, 1.05, 200)
     if np.any(1 + 3 * k1 * rho**2 + 5 * k2 * rho**4 <= 0.05):
         raise PaintscanError(f"k1 = {k1:g}, k2 = {k2:g} fold the image before its corners; use smaller values")
+
+
+def name_charts_in_scanset(scanset_dir, *, folder: str = "charts", corners=CORNERS,
+                           picture_height_mm: float | None = None, write: bool = True) -> pathlib.Path:
+    """Add a ``charts`` entry naming ``folder``'s two charts to a scan set's ``scanset.yaml`` (docs/scanset.md).
+
+    The entry is appended as text, so the rest of the file (comments included) stays as it was; a
+    file that already names other charts is refused, one that names these is left alone. With
+    ``write=False`` it only checks that the entry can be added (call it so before writing charts).
+    """
+    import yaml
+
+    path = pathlib.Path(scanset_dir) / "scanset.yaml"
+    entry = {"slanted_edge": f"{folder}/slanted_edge.tif", "checkerboard": f"{folder}/checkerboard.tif",
+             "checkerboard_corners": [int(n) for n in corners]}
+    if picture_height_mm is not None:
+        entry["picture_height_mm"] = float(picture_height_mm)
+    config = yaml.safe_load(path.read_text()) or {}
+    if "charts" in config:
+        if config["charts"] != entry:
+            raise PaintscanError(f"{path}: already names other charts; remove its charts entry first")
+        return path
+    if not write:
+        return path
+    text = path.read_text()
+    path.write_text(text + ("" if text.endswith("\n") else "\n")
+                    + yaml.safe_dump({"charts": entry}, sort_keys=False, default_flow_style=None))
+    return path

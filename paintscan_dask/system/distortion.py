@@ -7,7 +7,9 @@ kernel: it fits the ideal corner lattice ``(i, j)`` to the corners by least squa
 homography (Zhang's model of a planar target seen by an ideal pinhole camera: what remains is lens
 distortion) or an affine map (a target flat on a scanner bed), and returns each corner's shift
 from its place on the fitted grid. Their mean and largest length are the paper's "average and
-maximum distortion" (10.85 and 16.11 px for its camera, 0 for its scanner).
+maximum distortion" (10.85 and 16.11 px for its camera, 0 for its scanner). ``measure_distortion``
+is the driver on a chart scan; it holds one channel of the whole scan as float32 and its 8-bit
+copy (5 bytes per pixel: OpenCV needs the whole board at once).
 
 References
 ----------
@@ -19,12 +21,16 @@ D. C. Brown, "Decentering distortion of lenses", Photogrammetric Engineering 32 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy import optimize
 
 from paintscan_dask.errors import ChartError, ChoiceError
+from paintscan_dask.system.scan import read_channel
 
+CORNERS = (23, 17)
+"""Inner corners (columns, rows) of the paper's checkerboard (Fig. 6)."""
 GRID_FITS = ("homography", "affine")
 SUBPIX_CRITERIA = (100, 1e-4)
 """cornerSubPix stops after 100 iterations or when a corner moves less than 1e-4 px."""
@@ -151,3 +157,64 @@ def find_corners(image: np.ndarray, pattern) -> np.ndarray:
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, *SUBPIX_CRITERIA)
     refined = cv2.cornerSubPix(stretched, corners.reshape(-1, 1, 2), (half, half), (-1, -1), criteria)
     return refined.reshape(-1, 2).astype(np.float64)
+
+
+PREVIEW_SIDE = 800
+"""Longest side, px, of the chart's copy kept for the figure."""
+
+
+@dataclass(frozen=True)
+class Distortion:
+    """The corner shifts of a checkerboard scan, and a small copy of the scan for the figure."""
+
+    path: Path
+    channel: str
+    grid: GridShifts
+    shape: tuple[int, int]
+    preview: np.ndarray  # (rows, cols) float32, every ``preview_step``-th pixel of the scan
+    preview_step: int
+
+    @property
+    def mean_px(self) -> float:
+        return self.grid.mean_px
+
+    @property
+    def max_px(self) -> float:
+        return self.grid.max_px
+
+    def summary(self) -> str:
+        ny, nx = self.grid.magnitude.shape
+        return (f"checkerboard {self.path} ({self.channel}): {nx} x {ny} corners, shift from the fitted ideal "
+                f"grid ({self.grid.fit}): mean {self.mean_px:.3f} px, largest {self.max_px:.3f} px")
+
+
+def measure_distortion(path, *, corners=CORNERS, channel: str = "G", fit: str = "homography") -> Distortion:
+    """Corner shifts of a checkerboard scan (a 16-bit RGB TIFF) from the fitted ideal grid.
+
+    Parameters
+    ----------
+    path : path
+        The chart scan.
+    corners : (int, int)
+        Inner corners of the board (columns, rows); the paper's 23 x 17 by default.
+    channel : {"R", "G", "B"}
+        The channel measured.
+    fit : {"homography", "affine"}
+        The ideal grid (``grid_shifts``).
+
+    Raises
+    ------
+    ChartError, ScanSetError
+        Naming the file: not a 16-bit RGB TIFF, or no such checkerboard in it.
+    """
+    pattern = tuple(int(n) for n in corners)
+    if len(pattern) != 2 or min(pattern) < 3:
+        raise ChartError(f"the checkerboard needs at least 3 x 3 inner corners, got {corners}")
+    values, info = read_channel(path, channel=channel)
+    try:
+        grid = grid_shifts(find_corners(values, pattern), pattern, fit=fit)
+    except ChartError as exc:
+        raise ChartError(f"{info.path}: {exc}") from None
+    step = max(1, int(np.ceil(max(values.shape) / PREVIEW_SIDE)))
+    return Distortion(path=info.path, channel=channel, grid=grid, shape=values.shape,
+                      preview=values[::step, ::step].copy(), preview_step=step)

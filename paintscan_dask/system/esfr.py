@@ -16,7 +16,8 @@ or rows:
 MTF50 and MTF10 are where the MTF first falls to 0.5 and 0.1 (linear interpolation between the
 zero-padded FFT's samples, 1/2048 cycles/px apart). ``measure_resolution`` is the driver: it reads a
 window of one channel of a chart scan and turns MTF10 into the limiting resolution
-``LW/PH = 2 * f10 * PH / pitch`` (line widths per picture height; a cycle is two line widths).
+``LW/PH = 2 * f10 * PH / pitch`` (line widths per picture height; a cycle is two line widths),
+capped at Nyquist. Memory: the window, as float32, and its ESF.
 
 References
 ----------
@@ -29,10 +30,12 @@ pp. 135-138; sfrmat3 (2015).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from paintscan_dask.errors import ChartError
+from paintscan_dask.system.scan import pixel_pitch, read_channel
 
 OVERSAMPLING = 4
 """ESF bins per pixel (ISO 12233's 4x)."""
@@ -50,6 +53,10 @@ DERIVATIVE_CORRECTION_MAX = 10.0
 """sfrmat3's ceiling on the central-difference correction."""
 MAX_FREQUENCY = 1.0
 """MTF is returned up to this frequency, cycles/px (twice Nyquist)."""
+NYQUIST = 0.5
+"""cycles/px: the limiting resolution is capped here, as finer detail aliases."""
+PAPER_PICTURE_HEIGHT_MM = 200.0
+"""The picture height of the paper's LW/PH figures (4905 LW/PH for its scanner)."""
 
 
 @dataclass(frozen=True)
@@ -217,3 +224,72 @@ def _mtf(esf):
 def lw_per_ph(freq_cy_px: float, *, picture_height_mm: float, pixel_pitch_mm: float) -> float:
     """Line widths per picture height of a frequency in cycles/px: ``2 f PH / pitch``."""
     return 2.0 * freq_cy_px * picture_height_mm / pixel_pitch_mm
+
+
+@dataclass(frozen=True)
+class Resolution:
+    """The e-SFR of a chart scan and what it means at a picture height."""
+
+    path: Path
+    channel: str
+    sfr: EdgeSFR
+    picture_height_mm: float
+    pixel_pitch_mm: float
+
+    @property
+    def mtf50_cy_px(self) -> float:
+        return self.sfr.mtf50
+
+    @property
+    def mtf10_cy_px(self) -> float:
+        return self.sfr.mtf10
+
+    @property
+    def limiting_lw_ph(self) -> float:
+        """LW/PH at MTF 10 %, capped at Nyquist (an MTF that never falls to 10 % is capped too)."""
+        f10 = self.mtf10_cy_px
+        return lw_per_ph(min(f10, NYQUIST) if np.isfinite(f10) else NYQUIST,
+                         picture_height_mm=self.picture_height_mm, pixel_pitch_mm=self.pixel_pitch_mm)
+
+    def summary(self) -> str:
+        """One line: the edge, MTF50, MTF10 and the limiting resolution."""
+        axis = "columns" if self.sfr.vertical else "rows"
+        capped = " (capped at Nyquist)" if not self.mtf10_cy_px <= NYQUIST else ""
+        return (f"slanted edge {self.path} ({self.channel}): edge {abs(self.sfr.angle_deg):.2f} deg off the {axis}, "
+                f"MTF50 {self.mtf50_cy_px:.4f} cycles/px, MTF10 {self.mtf10_cy_px:.4f} cycles/px; limiting "
+                f"resolution {self.limiting_lw_ph:.0f} LW/PH{capped} (MTF 10 %, PH {self.picture_height_mm:g} mm, "
+                f"pitch {self.pixel_pitch_mm:.5g} mm)")
+
+
+def measure_resolution(path, *, picture_height_mm: float = PAPER_PICTURE_HEIGHT_MM, pixel_pitch_mm=None, dpi=None,
+                       channel: str = "G", roi=None) -> Resolution:
+    """The e-SFR of a slanted-edge chart scan (a 16-bit RGB TIFF): MTF50, MTF10 and LW/PH.
+
+    Parameters
+    ----------
+    path : path
+        The chart scan.
+    picture_height_mm : float
+        PH of ``LW/PH = 2 f PH / pitch``; the paper's 200 mm by default.
+    pixel_pitch_mm, dpi : float, optional
+        The scan's pixel pitch, or its resolution; by default from the TIFF's resolution tag.
+    channel : {"R", "G", "B"}
+        The channel measured.
+    roi : (row0, row1, col0, col1), optional
+        The window holding the edge (only it is read); the whole scan by default.
+
+    Raises
+    ------
+    ChartError, ScanSetError
+        Naming the file: not a 16-bit RGB TIFF, no edge, or an edge e-SFR cannot measure.
+    """
+    if not np.isfinite(picture_height_mm) or not picture_height_mm > 0:
+        raise ChartError(f"the picture height must be a positive number of mm, got {picture_height_mm:g}")
+    values, info = read_channel(path, channel=channel, window=roi)
+    pitch = pixel_pitch(info, pixel_pitch_mm=pixel_pitch_mm, dpi=dpi)
+    try:
+        sfr = edge_sfr(values)
+    except ChartError as exc:
+        raise ChartError(f"{info.path}: {exc}") from None
+    return Resolution(path=info.path, channel=channel, sfr=sfr, picture_height_mm=float(picture_height_mm),
+                      pixel_pitch_mm=pitch)
