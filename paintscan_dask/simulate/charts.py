@@ -128,7 +128,7 @@ def _board_reflectance(rows: slice, cols: slice, *, shape, corners, square_px, r
     squares' parity: a sum of two separable terms, so the Gaussian PSF (separable in any rotated
     frame) blurs each factor alone, into sums of ``Phi`` (``_blurred_square_wave``). The samples
     are taken at the undistorted positions of points spread over each pixel, so the blur is the
-    board's (it scales with the distortion's magnification, by at most ``k1`` where it is largest).
+    board's: it scales with the distortion's local magnification (radially 1 + 3 k1 rho^2 + 5 k2 rho^4).
     """
     s = SUPERSAMPLING
     offsets = (np.arange(s) + 0.5) / s - 0.5
