@@ -285,9 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     system = commands.add_parser("system", help="resolution (slanted edge) and distortion (checkerboard) of chart scans",
                                  description="Measure a chart scan: the e-SFR of a slanted edge (MTF50, and the "
-                                             "limiting resolution at MTF 10 %% in LW/PH) or the corner shifts of a "
+                                             "limiting resolution at MTF 10 % in LW/PH) or the corner shifts of a "
                                              "checkerboard from the fitted ideal grid; or both, from the charts a "
-                                             "scan set names. docs/system.md")
+                                             "scan set names (docs/system.md).")
     system.add_argument("chart_scan", metavar="CHART_SCAN", help="a 16-bit RGB TIFF, or a scan-set folder naming charts")
     system.add_argument("--chart", choices=["slanted-edge", "checkerboard"], help="what the TIFF shows")
     system.add_argument("--picture-height-mm", type=float, default=200.0,

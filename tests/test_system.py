@@ -123,6 +123,14 @@ def test_the_grid_fit_is_exact_on_a_projective_grid_and_finds_one_moved_corner()
     assert 0.8 < shifts.max_px < 1.0
 
 
+def test_corners_found_on_a_reduced_copy_are_refined_to_the_same_places(camera_charts):
+    folder, _ = camera_charts
+    green = tifffile.imread(folder / "checkerboard.tif")[..., 1].astype(np.float64)  # 336 x 432 px
+    direct = find_corners(green, (23, 17))
+    reduced = find_corners(green, (23, 17), detection_side=250)  # searched at half size
+    np.testing.assert_allclose(reduced, direct, atol=1e-3)
+
+
 def test_undistort_inverts_distort():
     points = np.random.default_rng(0).uniform(0, 300, (50, 2))
     back = undistort(distort(points, shape=(250, 300), k1=-0.05, k2=0.02), shape=(250, 300), k1=-0.05, k2=0.02)
@@ -249,3 +257,10 @@ def test_simulate_charts_into_a_scan_set_then_measure_it_from_the_command_line(t
     assert (root / "charts/checkerboard.tif").read_bytes() == before, "a refused command must not overwrite charts"
     name_charts_in_scanset(root, corners=(7, 5))  # the same entry again: left alone
     assert (root / "scanset.yaml").read_text().count("charts:") == 1
+
+
+@pytest.mark.parametrize("command", ["system", "simulate-charts"])
+def test_the_commands_have_help(command, capsys):
+    with pytest.raises(SystemExit) as done:
+        main([command, "--help"])
+    assert done.value.code == 0 and f"usage: paintscan {command}" in capsys.readouterr().out

@@ -179,21 +179,22 @@ def write_chart(path, shape, reflectance, *, seed: int, stream: int, dpi: float,
     """
     rows, cols = shape
     gain = WHITE_DN / WHITE_REFLECTANCE
+    tile_rows, tile_cols = (min(tile, -(-n // 16) * 16) for n in shape)  # a small chart is one small tile
 
     def tiles():
-        for r0 in range(0, rows, tile):
-            for c0 in range(0, cols, tile):
-                r1, c1 = min(r0 + tile, rows), min(c0 + tile, cols)
+        for r0 in range(0, rows, tile_rows):
+            for c0 in range(0, cols, tile_cols):
+                r1, c1 = min(r0 + tile_rows, rows), min(c0 + tile_cols, cols)
                 counts = reflectance(slice(r0, r1), slice(c0, c1)) * gain
                 rng = np.random.default_rng([seed, stream, r0, c0])
-                padded = np.zeros((tile, tile, 3), np.uint16)
+                padded = np.zeros((tile_rows, tile_cols, 3), np.uint16)
                 padded[:r1 - r0, :c1 - c0] = Scanner.expose(np.repeat(counts[..., None], 3, axis=-1), rng)
                 yield padded
 
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with tifffile.TiffWriter(path, bigtiff=rows * cols * 6 > 2**31) as tif:
-        tif.write(tiles(), shape=(rows, cols, 3), dtype=np.uint16, tile=(tile, tile), photometric="rgb",
+        tif.write(tiles(), shape=(rows, cols, 3), dtype=np.uint16, tile=(tile_rows, tile_cols), photometric="rgb",
                   planarconfig="contig", resolution=(dpi, dpi), resolutionunit="INCH", metadata=None)
     return path
 

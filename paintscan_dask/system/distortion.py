@@ -34,6 +34,10 @@ CORNERS = (23, 17)
 GRID_FITS = ("homography", "affine")
 SUBPIX_CRITERIA = (100, 1e-4)
 """cornerSubPix stops after 100 iterations or when a corner moves less than 1e-4 px."""
+DETECTION_SIDE = 1600
+"""Longest side, px, of the copy the corner detector searches; cornerSubPix then works at full resolution.
+On a 3606 x 4944 px scan the search at full size took 20.7 s of CPU and 4.0 GB, on the copy reduced 4x
+1.7 s, and the refined corners agreed to 5e-4 px."""
 
 
 @dataclass(frozen=True)
@@ -124,12 +128,14 @@ def _homography_dlt(source, target):
     return np.linalg.inv(tt) @ h @ ts
 
 
-def find_corners(image: np.ndarray, pattern) -> np.ndarray:
+def find_corners(image: np.ndarray, pattern, *, detection_side: int = DETECTION_SIDE) -> np.ndarray:
     """Inner corners (nx * ny, 2) in (x, y) px of a checkerboard in a 2-D linear image.
 
-    ``cv2.findChessboardCornersSB`` (exhaustive search, with its accuracy option) on the image
-    stretched to 8 bits between its 1st and 99th percentiles, then ``cv2.cornerSubPix`` on the
-    float32 image in a window of 0.4 of the median corner spacing (at least 2 px a side).
+    ``cv2.findChessboardCornersSB`` (exhaustive search, with its accuracy option) on a copy of the
+    image stretched to 8 bits between its 1st and 99th percentiles and, if its longer side exceeds
+    ``detection_side``, reduced by a whole factor (area means) to fit; then ``cv2.cornerSubPix`` on
+    the full-resolution float32 image in a window of 0.4 of the median corner spacing (at least
+    2 px a side).
 
     Raises
     ------
@@ -143,13 +149,16 @@ def find_corners(image: np.ndarray, pattern) -> np.ndarray:
     if not high > low:
         raise ChartError(f"no checkerboard of {pattern[0]} x {pattern[1]} inner corners found: the image is flat")
     stretched = np.clip((values - low) / (high - low), 0, 1).astype(np.float32)
-    eight_bit = np.round(stretched * 255).astype(np.uint8)
+    factor = max(1, int(np.ceil(max(values.shape) / detection_side)))
+    reduced = stretched if factor == 1 else cv2.resize(
+        stretched, (values.shape[1] // factor, values.shape[0] // factor), interpolation=cv2.INTER_AREA)
     flags = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
-    found, corners = cv2.findChessboardCornersSB(eight_bit, tuple(int(n) for n in pattern), flags=flags)
+    found, corners = cv2.findChessboardCornersSB(np.round(reduced * 255).astype(np.uint8),
+                                                 tuple(int(n) for n in pattern), flags=flags)
     if not found:
         raise ChartError(f"no checkerboard of {pattern[0]} x {pattern[1]} inner corners found "
                          "(check the count of inner corners, columns x rows, and that the board is whole)")
-    corners = corners.reshape(-1, 2).astype(np.float32)
+    corners = ((corners.reshape(-1, 2) + 0.5) * factor - 0.5).astype(np.float32)  # pixel centres of the reduced copy
     grid = corners.reshape(pattern[1], pattern[0], 2)
     spacing = np.median(np.concatenate([np.linalg.norm(np.diff(grid, axis=0), axis=-1).ravel(),
                                         np.linalg.norm(np.diff(grid, axis=1), axis=-1).ravel()]))

@@ -9,8 +9,8 @@ import numpy as np
 from paintscan_dask.system.esfr import NYQUIST, Resolution
 from paintscan_dask.system.distortion import Distortion
 
-ARROW_GAIN_PX = 20.0
-"""The largest shift is drawn this long on the chart, whatever its size."""
+ARROW_LENGTH = 0.8
+"""The largest shift is drawn this long on the chart, as a fraction of the corner spacing."""
 
 
 def _pyplot():
@@ -63,10 +63,11 @@ def distortion_figure(distortion: Distortion, path) -> Path:
     step = distortion.preview_step
     left.imshow(distortion.preview, cmap="gray", extent=(-0.5, distortion.shape[1] - 0.5,
                                                           distortion.shape[0] - 0.5, -0.5))
-    gain = ARROW_GAIN_PX / max(distortion.max_px, 1e-9)
     corners, shifts = grid.corners.reshape(-1, 2), grid.shifts.reshape(-1, 2)
+    spacing = np.median(np.linalg.norm(np.diff(grid.ideal, axis=1), axis=-1))
+    gain = ARROW_LENGTH * spacing / max(distortion.max_px, 1e-9)
     left.quiver(corners[:, 0], corners[:, 1], shifts[:, 0] * gain, shifts[:, 1] * gain, color="C3",
-                angles="xy", scale_units="xy", scale=1, width=0.003)
+                angles="xy", scale_units="xy", scale=1, width=0.004)
     left.set_title(f"corner shifts, drawn x{gain:.3g} (preview 1:{step})", fontsize=9)
     left.set_axis_off()
     right = fig.add_subplot(1, 2, 2, projection="3d")
