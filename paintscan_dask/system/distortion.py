@@ -8,8 +8,9 @@ homography (Zhang's model of a planar target seen by an ideal pinhole camera: wh
 distortion) or an affine map (a target flat on a scanner bed), and returns each corner's shift
 from its place on the fitted grid. Their mean and largest length are the paper's "average and
 maximum distortion" (10.85 and 16.11 px for its camera, 0 for its scanner). ``measure_distortion``
-is the driver on a chart scan; it holds one channel of the whole scan as float32 and its 8-bit
-copy (5 bytes per pixel: OpenCV needs the whole board at once).
+is the driver on a chart scan; it holds one channel of the whole scan as float32 and its stretched
+copy (8 bytes per pixel: OpenCV needs the whole board at once); the detector searches a copy of at
+most ``DETECTION_SIDE`` px a side (220 MB of OpenCV's own at 1600 px).
 
 References
 ----------
@@ -132,10 +133,10 @@ def find_corners(image: np.ndarray, pattern, *, detection_side: int = DETECTION_
     """Inner corners (nx * ny, 2) in (x, y) px of a checkerboard in a 2-D linear image.
 
     ``cv2.findChessboardCornersSB`` (exhaustive search, with its accuracy option) on a copy of the
-    image stretched to 8 bits between its 1st and 99th percentiles and, if its longer side exceeds
-    ``detection_side``, reduced by a whole factor (area means) to fit; then ``cv2.cornerSubPix`` on
-    the full-resolution float32 image in a window of 0.4 of the median corner spacing (at least
-    2 px a side).
+    image stretched to 8 bits between its 1st and 99th percentiles (of about 1e6 of its pixels)
+    and, if its longer side exceeds ``detection_side``, reduced by a whole factor (area means) to
+    fit; then ``cv2.cornerSubPix`` on the full-resolution float32 image in a window of 0.4 of the
+    median corner spacing (at least 2 px a side).
 
     Raises
     ------
@@ -145,10 +146,13 @@ def find_corners(image: np.ndarray, pattern, *, detection_side: int = DETECTION_
     import cv2
 
     values = np.asarray(image, dtype=np.float32)
-    low, high = np.percentile(values, [1, 99])
+    step = max(1, int(np.sqrt(values.size / 1e6)))  # percentiles of ~1e6 pixels
+    low, high = np.percentile(values[::step, ::step], [1, 99])
     if not high > low:
         raise ChartError(f"no checkerboard of {pattern[0]} x {pattern[1]} inner corners found: the image is flat")
-    stretched = np.clip((values - low) / (high - low), 0, 1).astype(np.float32)
+    stretched = values - np.float32(low)  # in place from here: one copy of the image
+    stretched /= np.float32(high - low)
+    np.clip(stretched, 0, 1, out=stretched)
     factor = max(1, int(np.ceil(max(values.shape) / detection_side)))
     reduced = stretched if factor == 1 else cv2.resize(
         stretched, (values.shape[1] // factor, values.shape[0] // factor), interpolation=cv2.INTER_AREA)
