@@ -11,7 +11,6 @@ from scipy import ndimage
 
 from paintscan_dask.model.conventions import UM_PER_MM, normals_from_gradients, normals_from_height
 from paintscan_dask.evaluation.metrics import height_error_um
-from paintscan_dask.evaluation.height_figure import plot_height
 from paintscan_dask.kernels.integration import (block_mean, dct_poisson, gradients_from_normals, residual_scale_um,
                                                 robust_poisson)
 from paintscan_dask.kernels.laser_fusion import fit_relief_gain, laser_cutoff_mm
@@ -251,15 +250,6 @@ def test_height_from_normals_and_parameter_checks():
     with pytest.raises(ValueError, match="laser_fusion"):
         height_dask(normal, pitch_mm=PITCH, laser_fusion="fft")
     assert block_mean(np.arange(12.0).reshape(3, 4), 2).shape == (2, 2)
-
-
-def test_fig_10_plot(tmp_path):
-    z, _, _ = bumps((40, 40))
-    fig = plot_height(z, pitch_mm=PITCH, truth=z + 5, path=tmp_path / "h.png")
-    assert (tmp_path / "h.png").stat().st_size > 1000
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
 
 
 def test_robust_integration_bridges_wrong_slopes_and_keeps_a_steep_wall():

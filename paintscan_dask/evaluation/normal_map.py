@@ -48,3 +48,35 @@ def normal_map_legend(size: int = 129, **options) -> np.ndarray:
     n = np.stack([x, y, np.sqrt(np.clip(1 - r2, 0, 1))])
     n[:, r2 > 1] = np.nan
     return normal_map_rgb(n, **options)
+
+
+def plot_normal_map(normal, extent_mm, *, max_slant_deg: float = 45.0):
+    """The normal map of unit normals (3, y, x) on the painting, in mm, with its key beside it: the
+    hemisphere of ``normal_map_legend`` seen from above, rings at 15, 30 and 45 degrees of slant
+    (radius sin(slant)) and the +x and +y directions of ``docs/conventions.md``."""
+    from matplotlib.patches import Circle
+
+    from paintscan_dask.evaluation.map_figure import FONT_PT, MAP_WIDTH_IN, figure, show_map
+
+    left, right, bottom, top = extent_mm
+    fig = figure(MAP_WIDTH_IN + 2.4, MAP_WIDTH_IN * (bottom - top) / (right - left) + 0.3)
+    map_ax, key_ax = fig.subplots(1, 2, width_ratios=[MAP_WIDTH_IN, 2.4])
+    show_map(map_ax, normal_map_rgb(normal, max_slant_deg=max_slant_deg), extent_mm)
+    key = normal_map_legend(257, max_slant_deg=max_slant_deg)
+    u = np.linspace(-1, 1, key.shape[0])
+    disc = (u[:, None] ** 2 + u[None, :] ** 2 <= 1).astype(float)
+    key_ax.imshow(np.dstack([key, disc]), extent=(-1, 1, 1, -1))  # transparent outside the hemisphere
+    for slant in (15, 30, 45):
+        radius = np.sin(np.radians(slant))
+        key_ax.add_patch(Circle((0, 0), radius, fill=False, color="black", lw=0.6, ls=":"))
+        key_ax.annotate(f"{slant}°", (radius * np.cos(np.pi / 4), -radius * np.sin(np.pi / 4)),
+                        fontsize=FONT_PT, ha="left", va="bottom")
+    key_ax.annotate("", (1.0, 0), (0, 0), arrowprops={"arrowstyle": "->", "lw": 1.0})
+    key_ax.annotate("", (0, 1.0), (0, 0), arrowprops={"arrowstyle": "->", "lw": 1.0})
+    key_ax.text(1.05, 0, "+x", fontsize=FONT_PT, va="center")
+    key_ax.text(0, 1.08, "+y", fontsize=FONT_PT, ha="center", va="top")
+    key_ax.set_xlim(-1.05, 1.3)
+    key_ax.set_ylim(1.25, -1.05)
+    key_ax.set_axis_off()
+    key_ax.set_title("key", fontsize=FONT_PT + 1)
+    return fig

@@ -1,8 +1,10 @@
-"""``paintscan report``: one self-contained HTML page about an archive.
+"""``paintscan report``: one self-contained HTML page about an archive, fit to publish.
 
-Figures are computed on a thinned copy of each map (at most ``PREVIEW_PX`` a
-side), so a report of a gigapixel painting needs little memory; the scores
-(``evaluate``) use every pixel.
+The maps show the painting's extent (``products.painting_extent``) as area-averaged previews of at most
+``preview.PREVIEW_PX`` a side, computed block by block (``evaluation/preview.py``), so a report of a
+gigapixel painting needs little memory; the scores (``metrics.table1``) use every pixel, chunk by chunk.
+Figures are inline PNGs shown at their own size (``DPI`` image pixels per 96 CSS px), so the fonts a
+reader sees are the points the figures were drawn with.
 """
 
 from __future__ import annotations
@@ -18,7 +20,12 @@ import xarray as xr
 from paintscan_dask.evaluation import metrics as evaluate
 from paintscan_dask.errors import ArchiveError
 
-PREVIEW_PX = 1024
+DPI = 144
+"""Image pixels per inch of a figure: 1.5 per CSS px (96 per inch), sharp on most laptop screens."""
+HEIGHT_PERCENTILE = 99.0
+"""The height map's colour limits: this percentile and its complement of the previewed heights."""
+ERROR_PERCENTILE = 99.0
+"""The error map's symmetric limits: this percentile of |estimate - truth| over the preview."""
 PAPER_TABLE1 = {  # the seed paper's Table 1, scanner column (Tominaga et al., Table 1)
     "reflectance_rmse": 0.0275, "normal_mean_deg": 9.77, "normal_max_deg": 86.55, "normal_min_deg": 0.0017,
     "height_mean_um": 14.33, "height_max_um": 164.6,
@@ -35,40 +42,45 @@ ROW_NAMES = {
     "height_mean_um": "height error mean (um)",
     "height_max_um": "height error max (um)",
 }
+STYLE = """
+body{font-family:system-ui,sans-serif;font-size:16px;line-height:1.45;max-width:1040px;margin:1.5em auto;
+padding:0 1em;color:#222}
+h1{font-size:1.7em;margin-bottom:.2em}h2{margin-top:1.8em;border-bottom:1px solid #ccc}
+table{border-collapse:collapse;margin:.6em 0;font-size:.92em}
+td,th{border:1px solid #bbb;padding:2px 8px;text-align:right}th{background:#f2f2f2}
+td:first-child,th:first-child{text-align:left}table.facts td{text-align:left}
+figure{margin:1em 0;max-width:100%}img{max-width:100%;height:auto}figcaption{font-size:.92em;color:#333;margin-top:.3em;max-width:48em}p{max-width:48em}
+.note{color:#444}.side{display:flex;flex-wrap:wrap;gap:0 1.5em;align-items:flex-start}
+.side figure{margin-top:.6em}
+"""
 
 
-def _thinned(array: xr.DataArray) -> np.ndarray:
-    step = max(1, -(-max(array.sizes["y"], array.sizes["x"]) // PREVIEW_PX))
-    return array.isel(y=slice(None, None, step), x=slice(None, None, step)).values
-
-
-def _png(figure) -> str:
+def _figure(fig, caption: str, alt: str) -> str:
+    """The figure as an inline PNG shown at its own size, with a caption."""
     buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
-    return f'<img src="data:image/png;base64,{base64.b64encode(buffer.getvalue()).decode()}">'
+    fig.savefig(buffer, format="png", dpi=DPI)
+    data = buffer.getvalue()
+    width, height = (int.from_bytes(data[offset:offset + 4], "big") for offset in (16, 20))  # PNG IHDR
+    css = 96 / DPI
+    return (f'<figure style="width:{round(width * css)}px"><img src="data:image/png;base64,{base64.b64encode(data).decode()}" '
+            f'width="{round(width * css)}" height="{round(height * css)}" alt="{html.escape(alt)}">'
+            f"<figcaption>{caption}</figcaption></figure>")
 
 
-def _image(rgb: np.ndarray, title: str) -> str:
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(6, 6 * rgb.shape[0] / rgb.shape[1]))
-    ax = fig.add_subplot()
-    ax.imshow(rgb, interpolation="nearest")
-    ax.set_title(title, fontsize=9)
-    ax.set_axis_off()
-    return _png(fig)
-
-
-def _table(header, rows) -> str:
-    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
+def _table(header, rows, *, css: str = "") -> str:
+    head = "<tr>" + "".join(f"<th>{html.escape(str(h))}</th>" for h in header) + "</tr>" if header else ""
     body = "".join("<tr>" + "".join(f"<td>{html.escape(_fmt(v))}</td>" for v in row) + "</tr>" for row in rows)
-    return f"<table><tr>{head}</tr>{body}</table>"
+    return f"<table{f' class={css!r}' if css else ''}>{head}{body}</table>"
 
 
 def _fmt(value) -> str:
     if isinstance(value, (float, np.floating)):
-        return f"{value:.4g}"
+        return "" if np.isnan(value) else f"{value:.4g}"
     return str(value)
+
+
+def _fixed(values, decimals: int) -> list[str]:
+    return [f"{v:.{decimals}f}" for v in values]
 
 
 def _percent(share) -> str:
@@ -76,69 +88,182 @@ def _percent(share) -> str:
     return f"{100 * share:.3f}"
 
 
-def _sections(ds: xr.Dataset, truth: xr.Dataset | None) -> list[str]:
-    from paintscan_dask.evaluation.height_figure import plot_height
-    from paintscan_dask.evaluation.normal_map import normal_map_rgb
+def _about(ds: xr.Dataset, grid) -> str:
+    pitch = float(ds.attrs["pixel_pitch_mm"])
+    rows = [["painting", ds.attrs.get("painting", "")],
+            ["painting frame", f"{ds.sizes['x']} x {ds.sizes['y']} px, "
+                               f"{ds.sizes['x'] * pitch:.1f} x {ds.sizes['y'] * pitch:.1f} mm"],
+            ["pixel pitch", f"{1000 * pitch:.2f} µm ({25.4 / pitch:.0f} dpi)"],
+            ["workflow", f"{ds.attrs.get('workflow', '')}, bin {ds.attrs.get('bin', 1)}"],
+            ["created", ds.attrs.get("created", "")], ["completed", ds.attrs.get("completed", "")],
+            ["paintscan", ds.attrs.get("software", {}).get("paintscan_dask", "")]]
+    stages = ds.attrs.get("paintscan_stages", {})
+    run = [[s, r.get("status"), r.get("finished", ""), r.get("seconds", "")] for s, r in stages.items()]
+    left, right, bottom, top = grid.extent_mm
+    return ("<h2>Archive and run</h2><div class='side'>" + _table(None, rows, css="facts")
+            + _table(["stage", "status", "finished", "seconds"], run) + "</div>"
+            + f"<p class='note'>The maps below show the painting's extent, x {left:.2f} to {right:.2f} mm and "
+              f"y {top:.2f} to {bottom:.2f} mm (the largest rectangle that every direction's scan covers; "
+              f"x to the right, y down), as means over {grid.factor} x {grid.factor} archive pixels "
+              f"({1000 * grid.preview_pitch_mm:.1f} µm a preview pixel).</p>")
+
+
+def _table1(ds, truth) -> str:
+    rows = evaluate.table1(ds, truth)
+    return ("<h2>Table 1: accuracy</h2><p>Scores over the painting 2 % of its size (at least 8 px) away from "
+            "its edge, every pixel; the paper's figures are those of its scanner on the oil painting "
+            "<i>River</i> (Tominaga et al., Table 1)." + ("" if truth is not None else
+            " Without a ground truth only the spectro points can be scored.") + "</p>"
+            + _table(["quantity", "this archive", "paper (scanner)"],
+                     [[ROW_NAMES[k], _percent(v) if k == "normal_present" else v, PAPER_TABLE1.get(k, "")]
+                      for k, v in rows.items()]))
+
+
+def _colour(ds, grid, spectro) -> str:
+    """The colour image with the points marked, beside the spectro points' table."""
+    from paintscan_dask.evaluation.map_figure import plot_colour_map
+    from paintscan_dask.evaluation.preview import colour_preview
+
+    spectro_xy = np.column_stack([ds.spectro_x.values, ds.spectro_y.values]) if "spectro_x" in ds else None
+    laser_xy = np.column_stack([ds.laser_x.values, ds.laser_y.values]) if "laser_x" in ds else None
+    figure = _figure(
+        plot_colour_map(colour_preview(grid, ds.rgb), grid.extent_mm, spectro_xy=spectro_xy, laser_xy=laser_xy),
+        "The estimated reflectance rendered in sRGB under CIE D65 (2 degree observer), averaged in linear "
+        "light. Circles: the spectro points, numbered as in the table and the spectra; triangles: the laser "
+        "points L1, L2, ... of the laser table.", "colour image with the measurement points")
+    table = ""
+    if spectro is not None:
+        table = _table(["point", "x (mm)", "y (mm)", "RMSE", "DE2000"],
+                       [[i + 1, f"{x:.2f}", f"{y:.2f}", f"{r:.4f}", f"{e:.2f}"] for i, ((x, y), r, e) in
+                        enumerate(zip(spectro.xy_mm, spectro.rmse, spectro.de2000))])
+        table += f"<p>mean RMSE {spectro.mean_rmse:.4f},<br>mean DE2000 {spectro.mean_de2000:.2f}</p>"
+    return f"<h2>Colour and measurement points</h2><div class='side'>{figure}<div>{table}</div></div>"
+
+
+def _spectra(ds, spectro) -> str:
     from paintscan_dask.evaluation.spectro import plot_spectro_points
 
-    out = []
-    stages = ds.attrs.get("paintscan_stages", {})
-    out.append("<h2>Run</h2>" + _table(["stage", "status", "seconds"],
-                                       [[s, r.get("status"), r.get("seconds", "")] for s, r in stages.items()]))
-    rows = evaluate.table1(ds, truth)
-    out.append("<h2>Table 1</h2><p>Scores over the painting, away from its edge; the paper's figures are "
-               "those of its scanner on the oil painting <i>River</i>.</p>"
-               + _table(["quantity", "this archive", "paper (scanner)"],
-                        [[ROW_NAMES[k], _percent(v) if k == "normal_present" else v, PAPER_TABLE1.get(k, "")]
-                         for k, v in rows.items()]))
-    if "rgb" in ds:
-        out.append("<h2>Colour (sRGB, D65)</h2>" + _image(_thinned(ds.rgb), "reflectance rendered under D65"))
-    spectro = evaluate.spectro_errors(ds)
-    if spectro is not None:
-        per_point = [[i + 1, x, y, r, e] for i, ((x, y), r, e) in
-                     enumerate(zip(spectro.xy_mm, spectro.rmse, spectro.de2000))]
-        out.append("<h2>Spectro points (Fig. 8)</h2>" + _png(plot_spectro_points(spectro))
-                   + _table(["point", "x (mm)", "y (mm)", "RMSE", "DE2000"], per_point)
-                   + f"<p>mean RMSE {spectro.mean_rmse:.4f}, mean DE2000 {spectro.mean_de2000:.2f}</p>")
-    if "normal" in ds:
-        out.append("<h2>Surface normals (Fig. 9)</h2><p>Vertical is white; the hue gives the direction of "
-                   "the tilt (red toward +x, then around toward +y), the saturation its slant (full at "
-                   "45 degrees); black: no normal.</p>" + _image(normal_map_rgb(_thinned(ds.normal)), "normals"))
-    if "height" in ds:
-        height = _thinned(ds.height)
-        step = -(-max(ds.sizes["y"], ds.sizes["x"]) // PREVIEW_PX)
-        laser = None
-        if "laser_height" in ds:
-            laser = np.column_stack([ds.laser_x.values, ds.laser_y.values, ds.laser_height.values])
-        fig = plot_height(height, pitch_mm=float(ds.attrs["pixel_pitch_mm"]) * max(1, step),
-                          truth=_thinned(truth.height) if truth is not None else None, laser=laser)
-        out.append("<h2>Surface height (Fig. 10)</h2><p>Red: estimated; black: truth; blue: laser points.</p>"
-                   + _png(fig))
-    return out
+    radius = ds.spectro_reflectance.attrs.get("spot_radius_mm", 0.5)
+    return "<h2>Spectro points (Fig. 8)</h2>" + _figure(
+        plot_spectro_points(spectro),
+        f"Reflectance factor against wavelength (nm) at each spectro point: the spectrophotometer's reading "
+        f"(black) and the estimate averaged over the spot, radius {radius:g} mm (red); RMSE over the 61 "
+        f"wavelengths and CIE DE2000 under D65.", "spectra at the spectro points")
+
+
+def _laser_table(ds, truth) -> str:
+    from paintscan_dask.evaluation.preview import values_at
+
+    xy = np.column_stack([ds.laser_x.values, ds.laser_y.values])
+    pitch = float(ds.attrs["pixel_pitch_mm"])
+    columns = [[f"L{i + 1}" for i in range(len(xy))], _fixed(xy[:, 0], 2), _fixed(xy[:, 1], 2),
+               _fixed(ds.laser_height.values, 1), _fixed(values_at(ds.height, xy, pitch_mm=pitch), 1)]
+    header = ["point", "x (mm)", "y (mm)", "laser (µm)", "estimated (µm)"]
+    if truth is not None:
+        columns.append(_fixed(values_at(truth.height, xy, pitch_mm=pitch), 1))
+        header.append("truth (µm)")
+    return ("<p>The laser points: the laser's height reading and, at the nearest pixel, the estimated height"
+            + (" and the truth" if truth is not None else "") + " (µm, positive toward the sensor).</p>"
+            + _table(header, zip(*columns)))
+
+
+def _normals(ds, grid) -> str:
+    from paintscan_dask.evaluation.normal_map import plot_normal_map
+    from paintscan_dask.evaluation.preview import normal_preview
+
+    return "<h2>Surface normals (Fig. 9)</h2>" + _figure(
+        plot_normal_map(normal_preview(grid, ds.normal), grid.extent_mm),
+        "The estimated surface normals, averaged over each preview pixel and renormalised. White: facing the "
+        "sensor; the hue gives the direction of the tilt (key, right: red toward +x, then around toward +y) "
+        "and the saturation its slant, full at 45 degrees and beyond; black: no normal.", "normal map")
+
+
+def _height(ds, truth, grid) -> str:
+    from paintscan_dask.evaluation.height_figure import laser_row, plot_height_maps, plot_height_profile
+    from paintscan_dask.evaluation.preview import robust_limits, values_at
+
+    height = grid.mean(ds.height)
+    limits = robust_limits(height, HEIGHT_PERCENTILE)
+    error = grid.mean(ds.height - truth.height) if truth is not None else None
+    error_limit = float(np.nanpercentile(np.abs(error), ERROR_PERCENTILE)) if error is not None else None
+    left, right, bottom, top = grid.extent_mm
+    pitch = float(ds.attrs["pixel_pitch_mm"])
+    x = ds.x.values[grid.x0:grid.x1]
+    row, laser_xy = np.array([], int), None
+    if "laser_x" in ds:
+        laser_xy = np.column_stack([ds.laser_x.values, ds.laser_y.values])
+        row = laser_row(laser_xy, grid.extent_mm)
+    if row.size:
+        y = np.interp(x, laser_xy[row, 0], laser_xy[row, 1])
+        where = "through the laser points " + ", ".join(f"L{i + 1}" for i in row) + \
+                " (straight between them, level beyond)"
+    else:
+        y = np.full_like(x, (top + bottom) / 2)
+        where = f"along y = {y[0]:.2f} mm"
+    path = np.column_stack([x, y])
+    caption = (f"Left: the estimated height (µm, positive toward the sensor); colour limits "
+               f"{limits[0]:.0f} to {limits[1]:.0f} µm, percentiles {100 - HEIGHT_PERCENTILE:g} and "
+               f"{HEIGHT_PERCENTILE:g} of the map. The dashed line is the profile below.")
+    if error is not None:
+        caption += (f" Right: the error, estimate − truth (µm); colour limits ±{error_limit:.0f} µm, the "
+                    f"percentile {ERROR_PERCENTILE:g} of |estimate − truth| over the map (Table 1 scores "
+                    f"the painting away from its edge).")
+    maps = _figure(plot_height_maps(height, grid.extent_mm, limits_um=limits, error=error,
+                                    error_limit_um=error_limit, path_mm=(x, y)), caption, "height maps")
+    laser = None
+    if row.size:
+        laser = ([f"L{i + 1}" for i in row], laser_xy[row, 0], ds.laser_height.values[row])
+    profile = plot_height_profile(
+        x, values_at(ds.height, path, pitch_mm=pitch),
+        truth_um=values_at(truth.height, path, pitch_mm=pitch) if truth is not None else None, laser=laser)
+    return "<h2>Surface height (Fig. 10)</h2>" + maps + _figure(
+        profile, f"Height (µm) at every archive pixel of the profile {where}: estimated (red)"
+                 + (", truth (black)" if truth is not None else "") + " and the laser readings (blue).",
+        "height profile") + (_laser_table(ds, truth) if "laser_x" in ds else "")
+
+
+def _open_truth(ds: xr.Dataset, truth):
+    """The truth dataset on the archive's grid (coordinates taken from the archive), or None."""
+    if truth is None:
+        candidate = Path(ds.attrs.get("scanset_path", "")) / "truth.zarr"
+        truth = candidate if candidate.is_dir() else None
+    if truth is None:
+        return None, None
+    truth_ds = xr.open_zarr(truth)
+    factor = int(ds.attrs.get("bin", 1))
+    if factor > 1 and truth_ds.paint.shape != (ds.sizes["y"], ds.sizes["x"]):
+        truth_ds = evaluate.truth_on_grid(truth_ds, factor)  # a quicklook of the truth's scan set
+    if truth_ds.paint.shape != (ds.sizes["y"], ds.sizes["x"]):
+        raise ArchiveError(f"{truth}: its grid {truth_ds.paint.shape} is not the archive's painting frame "
+                           f"{(ds.sizes['y'], ds.sizes['x'])}")
+    return truth, truth_ds.assign_coords(y=ds.y, x=ds.x)
 
 
 def write_report(archive, output, *, truth=None) -> Path:
     """Write the HTML report of ``archive`` to ``output``; ``truth`` defaults to the scan set's."""
+    from paintscan_dask.evaluation.preview import PreviewGrid
     from paintscan_dask.io.archive import open_archive
 
     ds = open_archive(archive)
-    if truth is None:
-        candidate = Path(ds.attrs.get("scanset_path", "")) / "truth.zarr"
-        truth = candidate if candidate.is_dir() else None
-    truth_ds = xr.open_zarr(truth) if truth is not None else None
-    factor = int(ds.attrs.get("bin", 1))
-    if truth_ds is not None and factor > 1 and truth_ds.paint.shape != (ds.sizes["y"], ds.sizes["x"]):
-        truth_ds = evaluate.truth_on_grid(truth_ds, factor)  # a quicklook of the truth's scan set
-    if truth_ds is not None and truth_ds.paint.shape != (ds.sizes["y"], ds.sizes["x"]):
-        raise ArchiveError(f"{truth}: its grid {truth_ds.paint.shape} is not the archive's painting frame")
+    truth, truth_ds = _open_truth(ds, truth)
+    grid = PreviewGrid.of(ds)
     title = f"paintscan report: {ds.attrs.get('painting', Path(archive).name)}"
-    style = ("body{font-family:sans-serif;max-width:60em;margin:2em auto}table{border-collapse:collapse}"
-             "td,th{border:1px solid #bbb;padding:2px 8px;text-align:right}img{max-width:100%}")
-    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-            f"<style>{style}</style></head><body><h1>{html.escape(title)}</h1>"
-            f"<p>archive <code>{html.escape(str(archive))}</code>"
-            + (f", truth <code>{html.escape(str(truth))}</code>" if truth is not None else "") + "</p>"
-            + "".join(_sections(ds, truth_ds)) + "</body></html>")
+    spectro = evaluate.spectro_errors(ds)
+    sections = [_about(ds, grid), _table1(ds, truth_ds)]
+    if "rgb" in ds:
+        sections.append(_colour(ds, grid, spectro))
+    if spectro is not None:
+        sections.append(_spectra(ds, spectro))
+    if "normal" in ds:
+        sections.append(_normals(ds, grid))
+    if "height" in ds:
+        sections.append(_height(ds, truth_ds, grid))
+    page = (f"<!doctype html><html lang='en'><head><meta charset='utf-8'>"
+            f"<meta name='viewport' content='width=device-width, initial-scale=1'>"
+            f"<title>{html.escape(title)}</title><style>{STYLE}</style></head><body>"
+            f"<h1>{html.escape(title)}</h1><p>archive <code>{html.escape(str(archive))}</code>"
+            + (f", ground truth <code>{html.escape(str(truth))}</code>" if truth is not None else "") + "</p>"
+            + "".join(sections) + "</body></html>")
     output = Path(output)
-    output.write_text(page)
+    output.write_text(page, encoding="utf-8")
     return output

@@ -95,17 +95,18 @@ def spectro_point_errors(reflectance_array, xy_mm, measured, *, pitch_mm, radius
     return SpectroComparison(xy, est, measured, rmse(est, measured), delta_e2000(est, measured))
 
 
-def plot_spectro_points(comparison: SpectroComparison, *, columns=5, title=None):
+def plot_spectro_points(comparison: SpectroComparison, *, columns=4, title=None):
     """A grid of small panels, estimate (red) vs measurement (black) per point, like the paper's Fig. 8.
 
-    Returns a ``matplotlib.figure.Figure`` (not shown; save it with ``fig.savefig``).
+    Panels are numbered as the points (1, 2, ...); text is at least ``map_figure.FONT_PT`` at the figure's
+    size. Returns a ``matplotlib.figure.Figure`` (not shown; save it with ``fig.savefig``).
     """
-    from matplotlib.figure import Figure
+    from paintscan_dask.evaluation.map_figure import FONT_PT, figure
 
     n = len(comparison.xy_mm)
     columns = max(1, min(columns, n))
     rows = max(1, -(-n // columns))
-    fig = Figure(figsize=(2.2 * columns, 1.8 * rows + 0.6), layout="constrained")
+    fig = figure(2.4 * columns, 1.9 * rows + 0.7)
     axes = fig.subplots(rows, columns, sharex=True, sharey=True, squeeze=False)
     for i, ax in enumerate(axes.ravel()):
         if i >= n:
@@ -113,13 +114,15 @@ def plot_spectro_points(comparison: SpectroComparison, *, columns=5, title=None)
             continue
         ax.plot(WAVELENGTHS, comparison.measured[i], color="black", lw=1.2, label="measured")
         ax.plot(WAVELENGTHS, comparison.estimate[i], color="red", lw=1.2, label="estimated")
-        ax.set_title(f"{i + 1}: RMSE {comparison.rmse[i]:.4f}, "
-                     f"$\\Delta E_{{00}}$ {comparison.de2000[i]:.2f}", fontsize=7)
+        ax.set_title(f"{i + 1}: RMSE {comparison.rmse[i]:.3f}, "
+                     f"$\\Delta E_{{00}}$ {comparison.de2000[i]:.2f}", fontsize=FONT_PT)
         ax.set_ylim(0, 1)
-        ax.tick_params(labelsize=6)
-    axes[0, 0].legend(fontsize=6, loc="upper left")
-    fig.supxlabel("wavelength (nm)", fontsize=8)
-    fig.supylabel("reflectance factor", fontsize=8)
+        ax.set_xticks([400, 500, 600, 700])
+        ax.tick_params(labelsize=FONT_PT)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=FONT_PT, loc="upper left")
+    fig.supxlabel("wavelength (nm)", fontsize=FONT_PT + 1)
+    fig.supylabel("reflectance factor", fontsize=FONT_PT + 1)
     fig.suptitle(title or f"{n} spectro points: mean RMSE {comparison.mean_rmse:.4f}, "
-                          f"mean $\\Delta E_{{00}}$ {comparison.mean_de2000:.2f}", fontsize=9)
+                          f"mean $\\Delta E_{{00}}$ {comparison.mean_de2000:.2f}", fontsize=FONT_PT + 1)
     return fig
