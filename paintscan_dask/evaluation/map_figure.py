@@ -14,12 +14,13 @@ MAP_WIDTH_IN = 6.5
 """Width of a single map: 624 CSS px, with room beside it in the report's 1040 px column for a table."""
 
 
-def figure(width_in: float, height_in: float):
-    """A matplotlib Figure (no pyplot state) with constrained layout and the report's font sizes."""
+def figure(width_in: float, height_in: float, *, layout: str | None = "constrained"):
+    """A matplotlib Figure (no pyplot state) of that size, with constrained layout unless told otherwise."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width_in, height_in), layout="constrained")
-    fig.get_layout_engine().set(w_pad=0.04, h_pad=0.04)
+    fig = Figure(figsize=(width_in, height_in), layout=layout)
+    if layout == "constrained":
+        fig.get_layout_engine().set(w_pad=0.04, h_pad=0.04)
     return fig
 
 

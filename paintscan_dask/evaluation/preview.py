@@ -3,11 +3,12 @@
 Every preview is read lazily and reduced chunk by chunk with dask (``block_means``): a task holds one
 stored chunk (512 x 512 px by default) and the sums of the blocks it touches, never the whole painting, so
 the memory a report needs is bounded by a row of chunks' partial sums plus a few copies of the preview
-(1024 x 1024 x 3 float64, 25 MB), whatever the size of the painting. Measured (``benchmarks/
-preview_memory.py``: tracemalloc peak of an area mean to 820 x 600 px of a (y, x, 3) float32 dask array in
-512 px chunks of 4100 x 3000, 8200 x 6000 and 16400 x 12000 px): 54, 42 and 44 MB; ``products.area_mean``
-(xarray's ``coarsen``, whose rechunk to whole blocks holds rows of chunks) gave the same means at a peak
-of 121, 221 and 467 MB, growing with the painting.
+(1024 x 1024 x 3 float64, 25 MB), whatever the size of the painting.
+
+Measured with benchmarks/preview_memory.py (tracemalloc peak of an area mean to 820 x 600 px of a
+(y, x, 3) float32 dask array in 512 px chunks of 4100 x 3000, 8200 x 6000 and 16400 x 12000 px): 54, 42
+and 44 MB; ``products.area_mean`` (xarray's ``coarsen``, whose rechunk to whole blocks holds rows of
+chunks) gave the same means at a peak of 121, 221 and 467 MB, growing with the painting.
 """
 
 from __future__ import annotations

@@ -106,23 +106,27 @@ def plot_spectro_points(comparison: SpectroComparison, *, columns=4, title=None)
     n = len(comparison.xy_mm)
     columns = max(1, min(columns, n))
     rows = max(1, -(-n // columns))
-    fig = figure(2.4 * columns, 1.9 * rows + 0.7)
-    axes = fig.subplots(rows, columns, sharex=True, sharey=True, squeeze=False)
+    width, height = 2.4 * columns, 1.9 * rows + 0.9
+    fig = figure(width, height, layout=None)  # fixed margins (inches): one draw instead of constrained layout's two
+    axes = fig.subplots(rows, columns, sharex=True, sharey=True, squeeze=False, gridspec_kw={
+        "left": 0.75 / width, "right": 1 - 0.1 / width, "bottom": 0.6 / height, "top": 1 - 0.55 / height,
+        "wspace": 0.12, "hspace": 0.45})
     for i, ax in enumerate(axes.ravel()):
         if i >= n:
             ax.set_axis_off()
+            axes.ravel()[i - columns].tick_params(labelbottom=True)  # the last panel of its column
             continue
         ax.plot(WAVELENGTHS, comparison.measured[i], color="black", lw=1.2, label="measured")
         ax.plot(WAVELENGTHS, comparison.estimate[i], color="red", lw=1.2, label="estimated")
-        ax.set_title(f"{i + 1}: RMSE {comparison.rmse[i]:.3f}, "
-                     f"$\\Delta E_{{00}}$ {comparison.de2000[i]:.2f}", fontsize=FONT_PT)
+        ax.set_title(f"{i + 1}: RMSE {comparison.rmse[i]:.3f}, ΔE₀₀ {comparison.de2000[i]:.2f}", fontsize=FONT_PT)
         ax.set_ylim(0, 1)
         ax.set_xticks([400, 500, 600, 700])
         ax.tick_params(labelsize=FONT_PT)
-        ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=FONT_PT, loc="upper left")
-    fig.supxlabel("wavelength (nm)", fontsize=FONT_PT + 1)
-    fig.supylabel("reflectance factor", fontsize=FONT_PT + 1)
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="upper right", ncols=2, fontsize=FONT_PT,
+               frameon=False, bbox_to_anchor=(1 - 0.1 / width, 1 - 0.02 / height))
+    fig.supxlabel("wavelength (nm)", fontsize=FONT_PT + 1, y=0.1 / height, va="bottom")
+    fig.supylabel("reflectance factor", fontsize=FONT_PT + 1, x=0.1 / width, ha="left")
     fig.suptitle(title or f"{n} spectro points: mean RMSE {comparison.mean_rmse:.4f}, "
-                          f"mean $\\Delta E_{{00}}$ {comparison.mean_de2000:.2f}", fontsize=FONT_PT + 1)
+                          f"mean ΔE₀₀ {comparison.mean_de2000:.2f}", fontsize=FONT_PT + 1, x=0.75 / width,
+                 y=1 - 0.1 / height, ha="left", va="top")
     return fig
