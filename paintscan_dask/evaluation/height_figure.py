@@ -34,7 +34,8 @@ def plot_height_maps(height, extent_mm, *, limits_um, error=None, error_limit_um
         fig = figure(9.8, 4.6 * aspect + 0.5)
         axes = fig.subplots(1, 2)
     else:
-        fig = figure(6.5, panels * (5.6 * aspect + 0.3))
+        width = 9.8 if aspect < 0.7 else 6.5
+        fig = figure(width, panels * ((width - 1.2) * aspect + 0.4))
         axes = fig.subplots(panels, 1, squeeze=False)[:, 0]
     shown = show_map(axes[0], height, extent_mm, cmap=HEIGHT_CMAP, vmin=limits_um[0], vmax=limits_um[1])
     colour_bar(fig, shown, axes[0], "height (µm)")

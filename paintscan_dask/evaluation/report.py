@@ -49,7 +49,8 @@ h1{font-size:1.7em;margin-bottom:.2em}h2{margin-top:1.8em;border-bottom:1px soli
 table{border-collapse:collapse;margin:.6em 0;font-size:.92em}
 td,th{border:1px solid #bbb;padding:2px 8px;text-align:right}th{background:#f2f2f2}
 td:first-child,th:first-child{text-align:left}table.facts td{text-align:left}
-figure{margin:1em 0;max-width:100%}img{max-width:100%;height:auto}figcaption{font-size:.92em;color:#333;margin-top:.3em;max-width:48em}p{max-width:48em}
+figure{margin:1em 0;max-width:100%}img{max-width:100%;height:auto}p{max-width:48em}
+figcaption{font-size:.92em;color:#333;margin-top:.3em;max-width:48em}
 .note{color:#444}.side{display:flex;flex-wrap:wrap;gap:0 1.5em;align-items:flex-start}
 .side figure{margin-top:.6em}
 """
@@ -62,8 +63,9 @@ def _figure(fig, caption: str, alt: str) -> str:
     data = buffer.getvalue()
     width, height = (int.from_bytes(data[offset:offset + 4], "big") for offset in (16, 20))  # PNG IHDR
     css = 96 / DPI
-    return (f'<figure style="width:{round(width * css)}px"><img src="data:image/png;base64,{base64.b64encode(data).decode()}" '
-            f'width="{round(width * css)}" height="{round(height * css)}" alt="{html.escape(alt)}">'
+    shown = round(width * css)
+    return (f'<figure style="width:{shown}px"><img src="data:image/png;base64,{base64.b64encode(data).decode()}" '
+            f'width="{shown}" height="{round(height * css)}" alt="{html.escape(alt)}">'
             f"<figcaption>{caption}</figcaption></figure>")
 
 
@@ -88,6 +90,13 @@ def _percent(share) -> str:
     return f"{100 * share:.3f}"
 
 
+def _points_xy(ds, kind: str):
+    """(n, 2) x, y in mm of the ``kind`` ("spectro" or "laser") points, or None if there are none."""
+    if f"{kind}_x" not in ds:
+        return None
+    return np.column_stack([ds[f"{kind}_x"].values, ds[f"{kind}_y"].values])
+
+
 def _about(ds: xr.Dataset, grid) -> str:
     pitch = float(ds.attrs["pixel_pitch_mm"])
     rows = [["painting", ds.attrs.get("painting", "")],
@@ -102,9 +111,11 @@ def _about(ds: xr.Dataset, grid) -> str:
     left, right, bottom, top = grid.extent_mm
     return ("<h2>Archive and run</h2><div class='side'>" + _table(None, rows, css="facts")
             + _table(["stage", "status", "finished", "seconds"], run) + "</div>"
-            + f"<p class='note'>The maps below show the painting's extent, x {left:.2f} to {right:.2f} mm and "
-              f"y {top:.2f} to {bottom:.2f} mm (the largest rectangle that every direction's scan covers; "
-              f"x to the right, y down), as means over {grid.factor} x {grid.factor} archive pixels "
+            + f"<p class='note'>The maps below show x {left:.2f} to {right:.2f} mm and y {top:.2f} to "
+              f"{bottom:.2f} mm (x to the right, y down; "
+            + ("the painting's extent, the largest rectangle that every direction's scan covers" if "affine" in ds
+               else "the whole frame: the archive is not registered")
+            + f"), as means over {grid.factor} x {grid.factor} archive pixels "
               f"({1000 * grid.preview_pitch_mm:.1f} µm a preview pixel).</p>")
 
 
@@ -124,10 +135,9 @@ def _colour(ds, grid, spectro) -> str:
     from paintscan_dask.evaluation.map_figure import plot_colour_map
     from paintscan_dask.evaluation.preview import colour_preview
 
-    spectro_xy = np.column_stack([ds.spectro_x.values, ds.spectro_y.values]) if "spectro_x" in ds else None
-    laser_xy = np.column_stack([ds.laser_x.values, ds.laser_y.values]) if "laser_x" in ds else None
     figure = _figure(
-        plot_colour_map(colour_preview(grid, ds.rgb), grid.extent_mm, spectro_xy=spectro_xy, laser_xy=laser_xy),
+        plot_colour_map(colour_preview(grid, ds.rgb), grid.extent_mm, spectro_xy=_points_xy(ds, "spectro"),
+                        laser_xy=_points_xy(ds, "laser")),
         "The estimated reflectance rendered in sRGB under CIE D65 (2 degree observer), averaged in linear "
         "light. Circles: the spectro points, numbered as in the table and the spectra; triangles: the laser "
         "points L1, L2, ... of the laser table.", "colour image with the measurement points")
@@ -154,7 +164,7 @@ def _spectra(ds, spectro) -> str:
 def _laser_table(ds, truth) -> str:
     from paintscan_dask.evaluation.preview import values_at
 
-    xy = np.column_stack([ds.laser_x.values, ds.laser_y.values])
+    xy = _points_xy(ds, "laser")
     pitch = float(ds.attrs["pixel_pitch_mm"])
     columns = [[f"L{i + 1}" for i in range(len(xy))], _fixed(xy[:, 0], 2), _fixed(xy[:, 1], 2),
                _fixed(ds.laser_height.values, 1), _fixed(values_at(ds.height, xy, pitch_mm=pitch), 1)]
@@ -179,47 +189,52 @@ def _normals(ds, grid) -> str:
 
 
 def _height(ds, truth, grid) -> str:
-    from paintscan_dask.evaluation.height_figure import laser_row, plot_height_maps, plot_height_profile
-    from paintscan_dask.evaluation.preview import robust_limits, values_at
+    from paintscan_dask.evaluation.height_figure import plot_height_maps
+    from paintscan_dask.evaluation.preview import robust_limits
 
     height = grid.mean(ds.height)
     limits = robust_limits(height, HEIGHT_PERCENTILE)
     error = grid.mean(ds.height - truth.height) if truth is not None else None
     error_limit = float(np.nanpercentile(np.abs(error), ERROR_PERCENTILE)) if error is not None else None
-    left, right, bottom, top = grid.extent_mm
-    pitch = float(ds.attrs["pixel_pitch_mm"])
-    x = ds.x.values[grid.x0:grid.x1]
-    row, laser_xy = np.array([], int), None
-    if "laser_x" in ds:
-        laser_xy = np.column_stack([ds.laser_x.values, ds.laser_y.values])
-        row = laser_row(laser_xy, grid.extent_mm)
-    if row.size:
-        y = np.interp(x, laser_xy[row, 0], laser_xy[row, 1])
-        where = "through the laser points " + ", ".join(f"L{i + 1}" for i in row) + \
-                " (straight between them, level beyond)"
-    else:
-        y = np.full_like(x, (top + bottom) / 2)
-        where = f"along y = {y[0]:.2f} mm"
-    path = np.column_stack([x, y])
-    caption = (f"Left: the estimated height (µm, positive toward the sensor); colour limits "
-               f"{limits[0]:.0f} to {limits[1]:.0f} µm, percentiles {100 - HEIGHT_PERCENTILE:g} and "
-               f"{HEIGHT_PERCENTILE:g} of the map. The dashed line is the profile below.")
+    path_mm, profile = _profile(ds, truth, grid)
+    caption = (f"Estimated height: µm, positive toward the sensor; colour limits {limits[0]:.0f} to "
+               f"{limits[1]:.0f} µm, percentiles {100 - HEIGHT_PERCENTILE:g} and {HEIGHT_PERCENTILE:g} of the map. "
+               f"The dashed line is the profile below.")
     if error is not None:
-        caption += (f" Right: the error, estimate − truth (µm); colour limits ±{error_limit:.0f} µm, the "
+        caption += (f" Height error: estimate − truth (µm); colour limits ±{error_limit:.0f} µm, the "
                     f"percentile {ERROR_PERCENTILE:g} of |estimate − truth| over the map (Table 1 scores "
                     f"the painting away from its edge).")
     maps = _figure(plot_height_maps(height, grid.extent_mm, limits_um=limits, error=error,
-                                    error_limit_um=error_limit, path_mm=(x, y)), caption, "height maps")
-    laser = None
+                                    error_limit_um=error_limit, path_mm=path_mm), caption, "height maps")
+    return ("<h2>Surface height (Fig. 10)</h2>" + maps + profile
+            + (_laser_table(ds, truth) if "laser_x" in ds else ""))
+
+
+def _profile(ds, truth, grid):
+    """The profile's path (x, y in mm) and its figure: through the longest row of laser points in the
+    extent (``laser_row``), straight between them and level beyond, else across the middle."""
+    from paintscan_dask.evaluation.height_figure import laser_row, plot_height_profile
+    from paintscan_dask.evaluation.preview import values_at
+
+    x = ds.x.values[grid.x0:grid.x1]
+    laser_xy = _points_xy(ds, "laser")
+    row = laser_row(laser_xy, grid.extent_mm) if laser_xy is not None else np.array([], int)
     if row.size:
+        y = np.interp(x, laser_xy[row, 0], laser_xy[row, 1])
+        where = ("through the laser points " + ", ".join(f"L{i + 1}" for i in row)
+                 + " (straight between them, level beyond)")
         laser = ([f"L{i + 1}" for i in row], laser_xy[row, 0], ds.laser_height.values[row])
-    profile = plot_height_profile(
+    else:
+        y = np.full_like(x, float(ds.y.values[(grid.y0 + grid.y1) // 2]))
+        where, laser = f"along y = {y[0]:.2f} mm", None
+    path, pitch = np.column_stack([x, y]), float(ds.attrs["pixel_pitch_mm"])
+    figure = plot_height_profile(
         x, values_at(ds.height, path, pitch_mm=pitch),
         truth_um=values_at(truth.height, path, pitch_mm=pitch) if truth is not None else None, laser=laser)
-    return "<h2>Surface height (Fig. 10)</h2>" + maps + _figure(
-        profile, f"Height (µm) at every archive pixel of the profile {where}: estimated (red)"
-                 + (", truth (black)" if truth is not None else "") + " and the laser readings (blue).",
-        "height profile") + (_laser_table(ds, truth) if "laser_x" in ds else "")
+    caption = (f"Height (µm) at every archive pixel of the profile {where}: estimated (red)"
+               + (", truth (black)" if truth is not None else "") + (" and the laser readings (blue)" if
+                                                                     laser else "") + ".")
+    return (x, y), _figure(figure, caption, "height profile")
 
 
 def _open_truth(ds: xr.Dataset, truth):
