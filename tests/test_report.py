@@ -49,16 +49,16 @@ def test_normal_and_colour_previews_average_what_they_should():
     ds = xr.Dataset({"normal": (("component", "y", "x"), da.from_array(normal, chunks=(3, 4, 3))),
                      "rgb": (("y", "x", "rgb_channel"), da.from_array(np.repeat(checker, 3, -1), chunks=(4, 3, 3)))},
                     coords={"y": np.arange(9) * 0.1, "x": np.arange(10) * 0.1}, attrs={"pixel_pitch_mm": 0.1})
-    grid = preview.PreviewGrid.of(ds, max_px=4)  # factor 3, trimmed to 9 x 9 px
-    assert (grid.factor, grid.y1, grid.x1) == (3, 9, 9)
+    grid = preview.PreviewGrid.of(ds, max_px=4)  # unregistered: the whole frame, factor 3, trimmed to 9 x 9 px
+    assert (grid.y0, grid.y1, grid.x0, grid.x1, grid.factor) == (0, 9, 0, 9, 3)
     assert grid.extent_mm == pytest.approx((-0.05, 0.85, 0.85, -0.05))
+    grid = preview.PreviewGrid(y0=1, y1=7, x0=3, x1=9, factor=2, pitch_mm=0.1)  # a crop off the corner
     got = preview.normal_preview(grid, ds.normal)
-    blocks = np.nanmean(normal[:, :9, :9].reshape(3, 3, 3, 3, 3), axis=(2, 4))
+    blocks = np.nanmean(normal[:, 1:7, 3:9].reshape(3, 3, 2, 3, 2), axis=(2, 4))
     np.testing.assert_allclose(got, blocks / np.linalg.norm(blocks, axis=0), rtol=1e-12)
-    # a 3 x 3 block of a checkerboard has 4 or 5 white pixels of 9: its mean is taken in linear light
-    white = np.add.outer(np.arange(0, 9, 3), np.arange(0, 9, 3)) % 2 == 0
-    expected = srgb_encode(np.where(white, 4, 5) / 9)
-    np.testing.assert_allclose(preview.colour_preview(grid, ds.rgb)[..., 1], expected, atol=1e-6)
+    # a 2 x 2 block of a checkerboard is half white: its mean is taken in linear light, then encoded
+    np.testing.assert_allclose(preview.colour_preview(grid, ds.rgb), srgb_encode(0.5), atol=1e-6)
+    assert srgb_encode(0.5) > 0.7  # not the mean of the code values, 0.5
 
 
 def test_previews_of_a_large_lazy_painting_stay_within_a_few_chunks():

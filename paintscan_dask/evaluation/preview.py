@@ -14,6 +14,7 @@ chunks) gave the same means at a peak of 121, 221 and 467 MB, growing with the p
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import xarray as xr
@@ -125,8 +126,7 @@ def colour_preview(grid: PreviewGrid, rgb: xr.DataArray) -> np.ndarray:
     import colour
 
     table = colour.cctf_decoding(np.arange(256) / 255.0, function="sRGB")
-    cropped = grid.crop(rgb)
-    linear = cropped.copy(data=cropped.data.map_blocks(table.__getitem__, dtype=np.float64))
+    linear = rgb.copy(data=rgb.data.map_blocks(partial(np.take, table), dtype=np.float64))
     return np.clip(colour.cctf_encoding(grid.mean(linear), function="sRGB"), 0, 1)
 
 
