@@ -91,6 +91,8 @@ def block_means(data, factor: int) -> np.ndarray:
     import dask.array as da
 
     data = da.asarray(data)
+    if factor == 1:
+        return data.astype(np.float64).compute()
     firsts, counts = [], []
     for chunks in data.chunks[:2]:
         starts = np.cumsum((0,) + chunks[:-1])
