@@ -5,7 +5,8 @@
 
 Each query runs in a fresh Python process (nothing cached in memory; the operating system's page cache is
 dropped first where this process may, as root on Linux) and is timed from ``xarray.open_zarr`` to the
-values in memory, imports excluded:
+values in memory, imports excluded; the time of ``open_zarr`` (whose first call in a process also loads
+codecs and starts zarr's threads) is reported apart:
 
 - ``point``: the spectrum of the pixel nearest the middle of the painting (plain xarray ``sel``);
 - ``spot``: ``ds.paintscan.spectrum`` over a 0.5 mm radius there;
@@ -45,6 +46,7 @@ QUERY = textwrap.dedent("""
     path, query = sys.argv[1], sys.argv[2]
     start = time.perf_counter()
     ds = xr.open_zarr(path)
+    opened = time.perf_counter()
     x, y = float(ds.x[ds.sizes["x"] // 2]), float(ds.y[ds.sizes["y"] // 2])
     if query == "point":
         values = ds.reflectance.sel(x=x, y=y, method="nearest").values
@@ -54,7 +56,7 @@ QUERY = textwrap.dedent("""
         values = ds.reflectance.sel(wavelength=550).values
     else:
         values = ds.height.sel(x=slice(x - 5, x + 5), y=slice(y - 5, y + 5)).values
-    print(json.dumps({"seconds": time.perf_counter() - start, "shape": list(values.shape)}))
+    print(json.dumps({"open": opened - start, "seconds": time.perf_counter() - opened, "shape": list(values.shape)}))
 """)
 
 
@@ -68,11 +70,13 @@ def drop_page_cache() -> bool:
         return False
 
 
-def timed(path, query: str) -> float:
+def timed(path, query: str) -> tuple[float, float]:
+    """(open_zarr seconds, query seconds) in a fresh process."""
     drop_page_cache()
     out = subprocess.run([sys.executable, "-c", QUERY, str(path), query], check=True, capture_output=True,
                          text=True).stdout
-    return json.loads(out.strip().splitlines()[-1])["seconds"]
+    result = json.loads(out.strip().splitlines()[-1])
+    return result["open"], result["seconds"]
 
 
 def copy_reflectance(archive, target: Path, layout: dict) -> None:
@@ -107,9 +111,12 @@ def main(argv=None):
     args = parser.parse_args(argv)
     print(f"page cache dropped before each query: {'yes' if drop_page_cache() else 'no (not root)'}")
     if not args.layouts:
+        print("| query | median (s) | min | max | open_zarr median (s) |")
+        print("|---|---|---|---|---|")
         for query in ("point", "spot", "band", "crop"):
-            times = [timed(args.archive, query) for _ in range(args.repeats)]
-            print(f"| {query} | {statistics.median(times):.3f} | {min(times):.3f} | {max(times):.3f} |")
+            opens, times = zip(*[timed(args.archive, query) for _ in range(args.repeats)])
+            print(f"| {query} | {statistics.median(times):.3f} | {min(times):.3f} | {max(times):.3f} | "
+                  f"{statistics.median(opens):.2f} |")
         return
     if args.workdir is None:
         parser.error("--layouts needs --workdir")
@@ -122,7 +129,7 @@ def main(argv=None):
     for _ in range(args.repeats):
         for name, path in stores.items():
             for query in ("point", "band"):
-                times[name, query].append(timed(path, query))
+                times[name, query].append(timed(path, query)[1])
     print("| layout | point spectrum (s) | 550 nm band (s) | size (GB) | files |")
     print("|---|---|---|---|---|")
     for name, path in stores.items():
