@@ -99,7 +99,8 @@ def _verify(args) -> int:
 def _report(args) -> None:
     from paintscan_dask.evaluation.report import write_report
 
-    log.info("report written to %s", write_report(args.archive, args.output, truth=args.truth))
+    log.info("report written to %s", write_report(args.archive, args.output, truth=args.truth,
+                                                  holdout=args.holdout))
 
 
 def _holdout(args) -> None:
@@ -261,6 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("archive", help="archive (path or catalog name)")
     report.add_argument("-o", "--output", default="report.html", help="HTML file to write (default: report.html)")
     report.add_argument("--truth", help="ground truth (default: the scan set's truth.zarr, if any)")
+    report.add_argument("--holdout", metavar="DIR", help="the output folder of `paintscan holdout` on this "
+                                                         "archive: its scores go into the report")
     report.set_defaults(func=_report)
 
     holdout = commands.add_parser(

@@ -17,6 +17,7 @@ from PIL import Image
 
 from paintscan_dask import products
 from paintscan_dask.cli import main
+from paintscan_dask.errors import ArchiveError
 from paintscan_dask.evaluation import preview
 from paintscan_dask.evaluation.height_figure import laser_row, plot_height_maps, plot_height_profile
 from paintscan_dask.evaluation.map_figure import FONT_PT, plot_colour_map, scale_bar_length
@@ -207,3 +208,38 @@ def test_the_page_loads_in_headless_chromium(page, tmp_path):
     assert grey.std() > 20 and (grey < 200).mean() > 0.1  # text, tables and figures, not a blank page
     embedded = base64.b64decode(re.search(r'src="data:image/png;base64,([^"]+)"', text).group(1))
     assert Image.open(io.BytesIO(embedded)).size[0] == images[0][1]
+
+
+def test_the_report_shows_the_scanner_rows_and_the_held_out_check(full_run, tmp_path):
+    """A copy of the scan set that names simulated charts, and the held-out check's scores of the archive
+    against itself: both reach the page, with the numbers their own functions give."""
+    import json
+    from dataclasses import asdict
+
+    from paintscan_dask.evaluation.holdout import compare
+    from paintscan_dask.io import archive as archive_io
+    from paintscan_dask.simulate.charts import name_charts_in_scanset, simulate_charts
+    from paintscan_dask.system import system_rows
+
+    scanset = tmp_path / "scanset"
+    shutil.copytree(full_run.scanset, scanset, ignore=shutil.ignore_patterns("truth.zarr"))
+    simulate_charts(scanset / "charts", edge_shape=(120, 90), board_shape=(150, 190), corners=(7, 5),
+                    square_px=16, sigma_px=1.2, seed=3)
+    name_charts_in_scanset(scanset, corners=(7, 5))
+    archive = tmp_path / "archive.zarr"
+    shutil.copytree(full_run.archive, archive)
+    archive_io.update_attrs(archive, scanset_path=str(scanset))
+    (tmp_path / "held").mkdir()
+    scores = compare(full_run.archive, full_run.archive, 90.0)
+    (tmp_path / "held" / "holdout.json").write_text(json.dumps([asdict(s) for s in scores]))
+
+    text = write_report(archive, tmp_path / "r.html", truth=full_run.scanset / "truth.zarr",
+                        holdout=tmp_path / "held").read_text(encoding="utf-8")
+    rows = system_rows(scanset)
+    assert f"resolution: MTF50 (cycles/px, slanted edge)</td><td>{rows['mtf50_cy_px']:.4g}</td>" in text
+    assert f"mean corner shift (px)</td><td>{rows['distortion_mean_px']:.4g}</td><td>0</td>" in text
+    assert "<td>4905</td>" in text and len(re.findall(r"<figcaption>", text)) == 7
+    for score in scores:
+        assert f"<td>90</td><td>{score.lamp}</td><td>{100 * score.median_relative_error:.1f}</td>" in text
+    with pytest.raises(ArchiveError, match="no holdout.json"):
+        write_report(archive, tmp_path / "r2.html", holdout=tmp_path)

@@ -12,6 +12,8 @@ from __future__ import annotations
 import base64
 import html
 import io
+import json
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +32,8 @@ PAPER_TABLE1 = {  # the seed paper's Table 1, scanner column (Tominaga et al., T
     "reflectance_rmse": 0.0275, "normal_mean_deg": 9.77, "normal_max_deg": 86.55, "normal_min_deg": 0.0017,
     "height_mean_um": 14.33, "height_max_um": 164.6,
 }
+PAPER_SYSTEM = {"limiting_resolution_lw_ph": 4905, "distortion_mean_px": 0.0, "distortion_max_px": 0.0}
+"""The paper's system evaluation of its scanner: 4905 LW/PH at a picture height of 200 mm, no distortion."""
 ROW_NAMES = {
     "reflectance_rmse": "spectral reflectance RMSE (spectro points)",
     "reflectance_de2000": "CIE DE2000 (spectro points)",
@@ -60,7 +64,11 @@ def _figure(fig, caption: str, alt: str) -> str:
     """The figure as an inline PNG shown at its own size, with a caption."""
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=DPI)
-    data = buffer.getvalue()
+    return _inline_png(buffer.getvalue(), caption, alt)
+
+
+def _inline_png(data: bytes, caption: str, alt: str) -> str:
+    """A PNG drawn at ``DPI``, inline and shown at its own size, with a caption."""
     width, height = (int.from_bytes(data[offset:offset + 4], "big") for offset in (16, 20))  # PNG IHDR
     css = 96 / DPI
     shown = round(width * css)
@@ -119,7 +127,59 @@ def _about(ds: xr.Dataset, grid) -> str:
               f"({1000 * grid.preview_pitch_mm:.1f} µm a preview pixel).</p>")
 
 
-def _table1(ds, truth) -> str:
+def _system(ds) -> tuple[dict, str]:
+    """The system evaluation's rows (resolution, distortion) and figures, from the charts the archive's scan
+    set names (``system.system_rows``); nothing if it names none or is not where the archive says."""
+    from paintscan_dask.errors import PaintscanError
+    from paintscan_dask.io.scanset import load_scanset
+    from paintscan_dask.system import system_rows
+
+    try:
+        scanset = load_scanset(ds.attrs.get("scanset_path", ""))
+    except PaintscanError:
+        return {}, ""
+    if scanset.charts is None:
+        return {}, ""
+    with tempfile.TemporaryDirectory() as folder:
+        rows = system_rows(scanset, figures=folder)
+        figures = [_inline_png(Path(rows.pop(key)).read_bytes(), caption, alt)
+                   for key, caption, alt in (
+                       ("mtf_figure", "MTF of the slanted-edge scan (ISO 12233 e-SFR, docs/system.md)", "MTF"),
+                       ("distortion_figure", "Corner shifts of the checkerboard scan from the fitted ideal grid "
+                                             "(arrows magnified; Fig. 6)", "distortion"))
+                   if rows.get(key)]
+    height = rows.get("picture_height_mm")
+    names = {"mtf50_cy_px": "resolution: MTF50 (cycles/px, slanted edge)",
+             "limiting_resolution_lw_ph": f"resolution at MTF 10 % (LW/PH, picture height {height:g} mm)"
+             if height else None,
+             "distortion_mean_px": "distortion: mean corner shift (px)",
+             "distortion_max_px": "distortion: largest corner shift (px)"}
+    table = {names[key]: (value, PAPER_SYSTEM.get(key, "")) for key, value in rows.items()
+             if key in names and value is not None}
+    section = ("<h2>The scanner (system evaluation)</h2>" + "".join(figures)) if figures else ""
+    return table, section
+
+
+def _holdout(path) -> str:
+    """The held-out-direction check's scores (``paintscan holdout``, ``evaluation/holdout.py``)."""
+    scores_file = Path(path) / "holdout.json"
+    if not scores_file.is_file():
+        raise ArchiveError(f"{path}: no holdout.json here; give the output folder of `paintscan holdout`")
+    scores = json.loads(scores_file.read_text())
+    return ("<h2>A scan predicted without it (held-out direction)</h2><p>The scan set was run again without "
+            "one direction; from that run's reflectance and normals the instrument model predicted what the "
+            "held-out direction recorded, <i>(H<sub>i</sub> &middot; s) (n &middot; l) / cos i</i>, compared here "
+            "with its scans where the whole run's selection kept them (no cast shadow or highlight, which the "
+            "model lacks), inside the rectangle every direction covers. Relative error: "
+            "|predicted &minus; measured| / measured over the three bands of each lamp.</p>"
+            + _table(["direction (deg)", "lamp", "median relative error (%)", "90th percentile (%)",
+                      "median signed error (%)", "observations"],
+                     [[f"{s['direction']:g}", s["lamp"], f"{100 * s['median_relative_error']:.1f}",
+                       f"{100 * s['p90_relative_error']:.1f}", f"{100 * s['median_signed_error']:+.1f}",
+                       s["observations"]] for s in scores]))
+
+
+def _table1(ds, truth, system_rows) -> str:
     rows = evaluate.table1(ds, truth)
     return ("<h2>Table 1: accuracy</h2><p>Scores over the painting 2 % of its size (at least 8 px) away from "
             "its edge, every pixel; the paper's figures are those of its scanner on the oil painting "
@@ -127,7 +187,7 @@ def _table1(ds, truth) -> str:
             " Without a ground truth only the spectro points can be scored.") + "</p>"
             + _table(["quantity", "this archive", "paper (scanner)"],
                      [[ROW_NAMES[k], _percent(v) if k == "normal_present" else v, PAPER_TABLE1.get(k, "")]
-                      for k, v in rows.items()]))
+                      for k, v in rows.items()] + [[name, *values] for name, values in system_rows.items()]))
 
 
 def _colour(ds, grid, spectro) -> str:
@@ -254,8 +314,9 @@ def _open_truth(ds: xr.Dataset, truth):
     return truth, truth_ds.assign_coords(y=ds.y, x=ds.x)
 
 
-def write_report(archive, output, *, truth=None) -> Path:
-    """Write the HTML report of ``archive`` to ``output``; ``truth`` defaults to the scan set's."""
+def write_report(archive, output, *, truth=None, holdout=None) -> Path:
+    """Write the HTML report of ``archive`` to ``output``; ``truth`` defaults to the scan set's; ``holdout``
+    is the folder of a ``paintscan holdout`` of the archive, whose scores the report then shows."""
     from paintscan_dask.evaluation.preview import PreviewGrid
     from paintscan_dask.io.archive import open_archive
 
@@ -264,7 +325,8 @@ def write_report(archive, output, *, truth=None) -> Path:
     grid = PreviewGrid.of(ds)
     title = f"paintscan report: {ds.attrs.get('painting', Path(archive).name)}"
     spectro = evaluate.spectro_errors(ds)
-    sections = [_about(ds, grid), _table1(ds, truth_ds)]
+    system_table, system_section = _system(ds)
+    sections = [_about(ds, grid), _table1(ds, truth_ds, system_table), system_section]
     if "rgb" in ds:
         sections.append(_colour(ds, grid, spectro))
     if spectro is not None:
@@ -273,6 +335,8 @@ def write_report(archive, output, *, truth=None) -> Path:
         sections.append(_normals(ds, grid))
     if "height" in ds:
         sections.append(_height(ds, truth_ds, grid))
+    if holdout is not None:
+        sections.append(_holdout(holdout))
     page = (f"<!doctype html><html lang='en'><head><meta charset='utf-8'>"
             f"<meta name='viewport' content='width=device-width, initial-scale=1'>"
             f"<title>{html.escape(title)}</title><style>{STYLE}</style></head><body>"
