@@ -74,12 +74,15 @@ def _demo(args) -> None:
     from paintscan_dask.pipeline import run, scheduler
     from paintscan_dask.evaluation.report import write_report
     from paintscan_dask.simulate import simulate_scanset
+    from paintscan_dask.simulate.charts import name_charts_in_scanset, simulate_charts
 
     folder = Path(args.dir)
     scanset = folder / "scanset"
     if not (scanset / "scanset.yaml").is_file():
         log.info("simulating a %d x %d px demo painting in %s", args.size, args.size, scanset)
         simulate_scanset(scanset, size=args.size, seed=DEMO_SEED)
+        simulate_charts(scanset / "charts", seed=DEMO_SEED)  # the scanner's resolution and distortion rows
+        name_charts_in_scanset(scanset)
     with scheduler():
         archive = run(scanset, folder / "archive.zarr", progress=_progress_factory())
     report = write_report(archive, folder / "report.html")
