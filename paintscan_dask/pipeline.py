@@ -35,7 +35,7 @@ import yaml
 
 from paintscan_dask.io import archive as archive_io
 from paintscan_dask import parameters
-from paintscan_dask.stages import estimate, height, ingest, normals, reflectance, register, select, warp
+from paintscan_dask.stages import estimate, height, ingest, normals, pyramids, reflectance, register, select, warp
 from paintscan_dask.errors import ArchiveError, InternalError, PaintscanError, StageError
 from paintscan_dask.runlog import TRACE_LOGGER, run_log
 from paintscan_dask.io.scanset import SCANSET_FILE, ScanSet, load_scanset
@@ -72,6 +72,8 @@ STAGES = {
                       provides=("select", "normals", "reflectance")),
     "height": Stage(height.run, height.PARAMETERS, requires=("normals",), outputs=("height",),
                     rules=height.PARAMETER_RULES),
+    "pyramids": Stage(pyramids.run, pyramids.PARAMETERS, requires=("normals", "reflectance", "height"),
+                      outputs=pyramids.OUTPUTS),
 }
 """Every stage by name, in the order of the method; a workflow picks and orders them."""
 

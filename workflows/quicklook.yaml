@@ -12,3 +12,4 @@ stages:
   register: {}
   estimate: {}       # warp, select, normals and reflectance in one pass; aligned is not stored
   height: {}
+  pyramids: {}     # OME-Zarr pyramids of colour, albedo, normal map and height (docs/viewers.md)

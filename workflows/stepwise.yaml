@@ -12,3 +12,4 @@ stages:
   normals: {}
   reflectance: {}
   height: {}
+  pyramids: {}     # OME-Zarr pyramids of colour, albedo, normal map and height (docs/viewers.md)

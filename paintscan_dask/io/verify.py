@@ -3,7 +3,8 @@
 A Zarr chunk that is missing reads back as the fill value, so an archive cannot be trusted by
 opening it. ``verify_archive`` reads every chunk of every array from the store and checks:
 
-- that it exists where it must: every chunk of a variable written whole, and every chunk of
+- that it exists where it must, in the root group and in groups at any depth (the OME-Zarr
+  images of stage ``pyramids``): every chunk of a variable written whole, and every chunk of
   each block that ``blockstore`` marked finished (paintscan writes fill-valued chunks too, so
   a missing one is damage, not an empty region);
 - that it decodes (a truncated chunk does not), and its CRC-32C checksum where the archive
@@ -108,13 +109,10 @@ def verify_archive(archive, *, progress=None) -> VerifyReport:
 
 
 def _arrays(root: zarr.Group) -> dict:
-    """Every array of the archive by path, the progress markers included."""
+    """Every array of the archive by path, in groups at any depth (the progress markers, the OME-Zarr
+    images) included."""
     with archive_io._quiet():
-        out = {name: root[name] for name in root.array_keys()}
-        if PROGRESS_GROUP in root:
-            group = root[PROGRESS_GROUP]
-            out.update({f"{PROGRESS_GROUP}/{name}": group[name] for name in group.array_keys()})
-    return out
+        return {name: node for name, node in root.members(max_depth=None) if isinstance(node, zarr.Array)}
 
 
 def _chunk_indices(array: zarr.Array):
@@ -173,6 +171,13 @@ def _short(exc: BaseException) -> str:
     return text if len(text) < 120 else text[:117] + "..."
 
 
+def _written(output: str, arrays: dict, markers: dict) -> list[str]:
+    """The block-written arrays of a stage's output: the variable itself, or for an output that is a group
+    (an OME-Zarr image) every array in it or with a marker under it; the output alone if there are none."""
+    inside = sorted({name for name in [*arrays, *markers] if name.startswith(output + "/")})
+    return inside if output not in arrays and inside else [output]
+
+
 def _check_records(attrs: dict, arrays: dict, markers: dict, report: VerifyReport) -> None:
     """Finished stages have every block of their variables marked, and ran on the inputs stored now."""
     from paintscan_dask.pipeline import STAGES
@@ -182,12 +187,13 @@ def _check_records(attrs: dict, arrays: dict, markers: dict, report: VerifyRepor
         if record.get("status") != "complete":
             report.unfinished.append(f"{stage} ({record.get('status')})")
             continue
-        for variable in STAGES[stage].outputs if stage in STAGES else ():
-            if variable not in arrays:
-                report.problems.append(f"stage {stage} is recorded complete but {variable} is missing")
-            elif variable not in markers or not np.all(markers[variable][...]):
-                report.problems.append(f"stage {stage} is recorded complete but blocks of {variable} are not "
-                                       "marked written")
+        for output in STAGES[stage].outputs if stage in STAGES else ():
+            for variable in _written(output, arrays, markers):
+                if variable not in arrays:
+                    report.problems.append(f"stage {stage} is recorded complete but {variable} is missing")
+                elif variable not in markers or not np.all(markers[variable][...]):
+                    report.problems.append(f"stage {stage} is recorded complete but blocks of {variable} are "
+                                           "not marked written")
         for dep, ident in record.get("inputs", {}).items():
             if records.get(dep, {}).get("identity") != ident:
                 report.problems.append(f"stage {stage} ran on another {dep} than the archive holds now (stale)")
