@@ -24,6 +24,8 @@ with completion markers (``io.blockstore``), from the stored level before, so a 
 
 from __future__ import annotations
 
+import warnings
+
 import dask.array as da
 import numpy as np
 import xarray as xr
@@ -169,10 +171,12 @@ def write_pyramid(archive, path: str, level0: da.Array, *, pitch_mm: float, orig
     ngff.declare_levels(archive, path, shapes, dtype=level0.dtype, chunk=chunk, channels=channels)
     group = zarr.open_group(str(archive), path=path, mode="r", use_consolidated=False)
     source = level0.rechunk(ngff.level_chunks(shapes[0], chunk, channels))
-    for level in range(len(shapes)):
-        if level:
-            source = _halved(group[str(level - 1)], chunk)
-        store_blocks(source, archive, f"{path}/{level}", progress=progress)
+    with warnings.catch_warnings():  # set here, in the thread that computes: the filters are the process's
+        warnings.filterwarnings("ignore", message="Mean of empty slice", category=RuntimeWarning)  # no data: NaN
+        for level in range(len(shapes)):
+            if level:
+                source = _halved(group[str(level - 1)], chunk)
+            store_blocks(source, archive, f"{path}/{level}", progress=progress)
     coarsest = group[str(len(shapes) - 1)][...]
     omero = _omero(attrs, coarsest if channels is not None else coarsest[None])
     ome = ngff.multiscales_attrs(path.rsplit("/", 1)[-1], shapes, pitch_mm=pitch_mm, origin_mm=origin_mm,
