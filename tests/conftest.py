@@ -128,7 +128,8 @@ def full_run(tmp_path_factory) -> FullRun:
 
 def assert_same_archive(expected, actual) -> None:
     """Every variable (data and coordinates) of two archives: names, dims, dtype, attrs and values, bit for bit
-    (NaN equal to NaN); and the root attributes that describe the content."""
+    (NaN equal to NaN); the root attributes that describe the content; and the OME-Zarr pyramids, every
+    array and attribute."""
     import xarray as xr
 
     a, b = xr.open_zarr(expected), xr.open_zarr(actual)
@@ -144,3 +145,19 @@ def assert_same_archive(expected, actual) -> None:
         assert a.attrs.get(key) == b.attrs.get(key), key
     params = {s: r.get("params") for s, r in a.attrs["paintscan_stages"].items()}
     assert params == {s: r.get("params") for s, r in b.attrs["paintscan_stages"].items()}
+    ome_a, ome_b = _ome_nodes(expected), _ome_nodes(actual)
+    assert sorted(ome_a) == sorted(ome_b)
+    for name, node in ome_a.items():
+        other = ome_b[name]
+        assert dict(node.attrs) == dict(other.attrs), name
+        if hasattr(node, "dtype"):
+            assert node.dtype == other.dtype, name
+            assert np.array_equal(node[...], other[...], equal_nan=node.dtype.kind == "f"), name
+
+
+def _ome_nodes(archive) -> dict:
+    """The OME-Zarr images of an archive (stage pyramids): every group and array under ``ome/``, by path."""
+    import zarr
+
+    root = zarr.open_group(str(archive), mode="r", use_consolidated=False)
+    return {name: node for name, node in root.members(max_depth=None) if name.startswith("ome/")}

@@ -30,14 +30,15 @@ def painting(tmp_path_factory):
 def registered(painting, tmp_path_factory):
     """The painting ingested and registered: what both ways of estimating start from."""
     workflow = load_workflow("archive", overrides=["ingest.chunk=128"])
-    for stage in ("estimate", "height"):
+    for stage in ("estimate", "height", "pyramids"):
         workflow.stages.pop(stage)
     return run(painting, tmp_path_factory.mktemp("registered") / "archive.zarr", workflow=workflow)
 
 
 def _run(painting, registered, archive, workflow):
     shutil.copytree(registered, archive)
-    workflow.stages.pop("height")
+    for stage in ("height", "pyramids"):
+        workflow.stages.pop(stage)
     return xr.open_zarr(run(painting, archive, workflow=workflow))
 
 

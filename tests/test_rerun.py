@@ -101,7 +101,7 @@ def test_a_changed_parameter_reruns_that_stage_and_what_reads_it_and_changing_it
     second = _records(archive)
     rerun = {s for s in second
              if second[s]["started"] != first[s]["started"] or second[s]["identity"] != first[s]["identity"]}
-    assert rerun == {"estimate", "height"}
+    assert rerun == {"estimate", "height", "pyramids"}
     assert all(second[s]["status"] == "complete" for s in second)
     result = _run(full_run, archive, quiet=False)  # the defaults again: the archive of the uninterrupted run
     assert result.returncode == 0, result.stderr
@@ -116,7 +116,7 @@ def test_from_reruns_a_stage_and_every_later_one(full_run, tmp_path):
     assert result.returncode == 0, result.stderr
     assert "estimate: --from estimate; rerunning it" in result.stderr
     second = _records(archive)
-    assert {s for s in second if second[s]["started"] != first[s]["started"]} == {"estimate", "height"}
+    assert {s for s in second if second[s]["started"] != first[s]["started"]} == {"estimate", "height", "pyramids"}
     assert_same_archive(full_run.archive, archive)
     result = _run(full_run, archive, "--from", "teleport")
     assert result.returncode == 2 and "--from teleport: not a stage of workflow archive" in _one_line(result.stderr)
