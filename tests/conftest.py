@@ -145,6 +145,12 @@ def assert_same_archive(expected, actual) -> None:
         assert a.attrs.get(key) == b.attrs.get(key), key
     params = {s: r.get("params") for s, r in a.attrs["paintscan_stages"].items()}
     assert params == {s: r.get("params") for s, r in b.attrs["paintscan_stages"].items()}
+    assert_same_pyramids(expected, actual)
+
+
+def assert_same_pyramids(expected, actual) -> None:
+    """The OME-Zarr images of two archives (stage pyramids): every group's attributes and every array, bit for
+    bit."""
     ome_a, ome_b = _ome_nodes(expected), _ome_nodes(actual)
     assert sorted(ome_a) == sorted(ome_b)
     for name, node in ome_a.items():

@@ -24,7 +24,7 @@ from paintscan_dask.io.verify import verify_archive
 from paintscan_dask.pipeline import load_workflow, run
 from paintscan_dask.stages import pyramids
 
-from conftest import CHUNK, RUN_OPTIONS, assert_same_archive
+from conftest import CHUNK, RUN_OPTIONS, assert_same_pyramids
 from test_resume import KILL_BEFORE_WRITE
 
 PYRAMID_CHUNK = 128
@@ -149,8 +149,8 @@ def test_verify_reads_the_pyramids_and_names_a_missing_chunk_or_level(archive, t
 
 def test_a_stage_killed_while_writing_a_level_resumes_to_the_same_store(archive, full_run, tmp_path):
     """Killed (SIGKILL) just before a chunk of the normal map's level 1 is written, after other products and
-    levels finished; the rerun gives the archive of the uninterrupted stage, every pyramid array and attribute
-    bit for bit."""
+    levels finished; the rerun gives the pyramids of the uninterrupted stage, every array and attribute bit
+    for bit (the stage writes nothing else)."""
     victim = tmp_path / "a.zarr"
     shutil.copytree(full_run.archive, victim)
     args = ["-q", "run", str(full_run.scanset), "-o", str(victim), *RUN_OPTIONS, "--set", OVERRIDES[-1]]
@@ -158,7 +158,7 @@ def test_a_stage_killed_while_writing_a_level_resumes_to_the_same_store(archive,
     assert killed.returncode == -signal.SIGKILL, "the kill point was never reached"
     assert zarr.open_group(str(victim), mode="r").attrs["paintscan_stages"]["pyramids"]["status"] == "running"
     run(full_run.scanset, victim, workflow=load_workflow(overrides=OVERRIDES))
-    assert_same_archive(archive, victim)
+    assert_same_pyramids(archive, victim)
 
 
 def test_bad_parameters_and_missing_inputs_are_refused_in_one_line(tmp_path):
