@@ -48,11 +48,10 @@ def measure(archive: Path, chunk: int, repeats: int) -> None:
     scratch = Path(tempfile.mkdtemp(prefix="pyramids-")) / "p.zarr"
     zarr.open_group(str(scratch), mode="w", zarr_format=3)
     try:
-        for name, level0, attrs in level_zero(ds, colour_dtype="uint8", normal_map_dtype="uint8",
-                                              normal_y_up=False):
-            path = f"{GROUP}/{name}"
+        for product in level_zero(ds, colour_dtype="uint8", normal_map_dtype="uint8", normal_y_up=False):
+            name, path = product.name, f"{GROUP}/{product.name}"
             wall, cpu = time.perf_counter(), time.process_time()
-            levels = write_pyramid(scratch, path, level0, pitch_mm=pitch, origin_mm=origin, chunk=chunk, attrs=attrs)
+            levels = write_pyramid(scratch, product, pitch_mm=pitch, origin_mm=origin, chunk=chunk)
             wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
             group = zarr.open_group(str(scratch), path=path, mode="r")
             finest, coarsest = group["0"], group[str(levels - 1)]

@@ -17,14 +17,17 @@ so that is the mean of the values) and rounded half to even; a block without dat
 Levels halve until the image fits in one ``chunk`` x ``chunk`` px chunk.
 
 Memory: every task holds one output chunk's input, a 2 ``chunk`` x 2 ``chunk`` px block of the
-level before (float64, 3 channels: 25 MiB at 512 px), or for level 0 one archive chunk of
-``reflectance`` (61 bands); no level is ever whole in memory. Each level is written block by block
+level before (float64, 3 channels: 25 MiB at 512 px), or for level 0 one archive chunk of the
+product's source; no level is ever whole in memory. The largest is the colour's level 0:
+``products.colour`` on one 512 px chunk of ``reflectance`` (61 bands) holds about 0.4 GiB, and the stage
+peaked at 1.1 GiB with 2 threads at 2048 px, 0.88 GiB on 4 chunks of it (``benchmarks/pyramids.py``). Each level is written block by block
 with completion markers (``io.blockstore``), from the stored level before, so a killed stage resumes.
 """
 
 from __future__ import annotations
 
 import warnings
+from typing import TYPE_CHECKING, NamedTuple
 
 import dask.array as da
 import numpy as np
@@ -39,13 +42,18 @@ from paintscan_dask.io.blockstore import store_blocks
 from paintscan_dask.parameters import Choice, Flag, Integer
 from paintscan_dask.stages.observations import is_stored
 
+if TYPE_CHECKING:
+    from collections.abc import Iterator
+
 GROUP = "ome"
 PRODUCTS = ("colour", "albedo", "normal_map", "height")
 OUTPUTS = tuple(f"{GROUP}/{name}" for name in PRODUCTS)
 INPUTS = ("reflectance", "albedo", "normal", "height")
 NO_DATA = 0
 DEFAULT_CHUNK = 512
-"""Chunk side (px) of every level: the archive's own chunk, so level 0 is one task per archive chunk."""
+"""Chunk side (px) of every level, the archive's own: a viewer's 1024 px window of level 0 read in 94 ms
+(the four images) against 203 ms in 256 px chunks and 208 ms in 1024 px ones, at 2048 px
+(``benchmarks/pyramids.py``)."""
 CODE_DTYPES = ("uint8", "uint16")
 DOWNSCALING_METADATA = {"description": "level k: the NaN-aware mean of 2 x 2 px blocks of level k - 1 (a block at "
                                        "an odd far edge: of the pixels it has)",
@@ -67,10 +75,9 @@ def run(scanset, archive, *, progress=None, chunk: int = DEFAULT_CHUNK, colour_d
         ds = xr.open_zarr(archive, consolidated=False)
     pitch = float(group.attrs["pixel_pitch_mm"])
     origin = (float(ds.y[0]), float(ds.x[0]))
-    for name, level0, attrs in level_zero(ds, colour_dtype=colour_dtype, normal_map_dtype=normal_map_dtype,
-                                          normal_y_up=normal_y_up):
-        write_pyramid(archive, f"{GROUP}/{name}", level0, pitch_mm=pitch, origin_mm=origin, chunk=chunk,
-                      attrs=attrs, progress=progress)
+    for product in level_zero(ds, colour_dtype=colour_dtype, normal_map_dtype=normal_map_dtype,
+                              normal_y_up=normal_y_up):
+        write_pyramid(archive, product, pitch_mm=pitch, origin_mm=origin, chunk=chunk, progress=progress)
 
 
 def encode(values, dtype) -> np.ndarray:
@@ -97,23 +104,35 @@ def _channels_first(data: xr.DataArray, dtype) -> da.Array:
     return da.map_blocks(encode, values, np.dtype(dtype), dtype=np.dtype(dtype))
 
 
-def level_zero(ds, *, colour_dtype: str, normal_map_dtype: str, normal_y_up: bool):
-    """(name, level-0 dask array, group attributes) of each product of ``PRODUCTS``."""
+class Product(NamedTuple):
+    """One image: its group name, level 0 (dask, (c,) y, x), the group's ``paintscan`` attributes, and
+    per channel a label and a display colour (NGFF ``omero``)."""
+
+    name: str
+    level0: da.Array
+    attrs: dict
+    labels: tuple
+    colors: tuple = ("FFFFFF",)
+
+
+RGB = ("FF0000", "00FF00", "0000FF")
+
+
+def level_zero(ds, *, colour_dtype: str, normal_map_dtype: str, normal_y_up: bool) -> Iterator[Product]:
+    """Each image of ``PRODUCTS``, lazily, from the archive opened as ``ds``."""
     y = "up" if normal_y_up else "down"
     colour = products.colour(ds, illuminant="D65", space="sRGB")
     normal_map = products.normal_map(ds, y_up=normal_y_up)
-    rgb = {"labels": ["R", "G", "B"], "colors": ["FF0000", "00FF00", "0000FF"]}
-    yield "colour", _channels_first(colour, colour_dtype), {
-        "long_name": "sRGB (gamma-encoded) of the reflectance under D65", "units": "1",
-        "source": "reflectance", "encoding": packing(colour_dtype), **rgb}
-    yield "albedo", ds.albedo.data, {"long_name": ds.albedo.attrs.get("long_name", "albedo"), "units": "1",
-                                     "source": "albedo"}
-    yield "normal_map", _channels_first(normal_map, normal_map_dtype), {
+    yield Product("colour", _channels_first(colour, colour_dtype), {
+        "long_name": "sRGB (gamma-encoded) of the reflectance under D65", "units": "1", "source": "reflectance",
+        "encoding": packing(colour_dtype)}, ("R", "G", "B"), RGB)
+    yield Product("albedo", ds.albedo.data, {"long_name": ds.albedo.attrs.get("long_name", "albedo"), "units": "1",
+                                             "source": "albedo"}, ("albedo",))
+    yield Product("normal_map", _channels_first(normal_map, normal_map_dtype), {
         "long_name": f"normal map (n + 1) / 2, x right, y {y}, z toward the viewer", "units": "1",
-        "source": "normal", "y_axis": y, "encoding": packing(normal_map_dtype),
-        "labels": ["nx", f"ny ({y})", "nz"], "colors": rgb["colors"]}
-    yield "height", ds.height.data, {"long_name": "surface height toward the sensor", "units": "um",
-                                     "source": "height"}
+        "source": "normal", "y_axis": y, "encoding": packing(normal_map_dtype)}, ("nx", f"ny ({y})", "nz"), RGB)
+    yield Product("height", ds.height.data, {"long_name": "surface height toward the sensor", "units": "um",
+                                             "source": "height"}, ("height",))
 
 
 def halve(block: np.ndarray) -> np.ndarray:
@@ -143,29 +162,27 @@ def _halved(previous: zarr.Array, chunk: int) -> da.Array:
     return source.map_blocks(halve, chunks=source.chunks[:-2] + halved, dtype=previous.dtype)
 
 
-def _omero(attrs: dict, coarsest: np.ndarray) -> dict:
-    """Display hints (NGFF ``omero``): each channel's label, colour and window; for floats the
-    0.5-99.5 % range of the coarsest level."""
+def _omero(product: Product, coarsest: np.ndarray) -> dict:
+    """Display hints (NGFF ``omero``): each channel's label, colour and window, for codes 0 to the
+    largest one, for floats the 0.5-99.5 % range of the coarsest level ((c, y, x))."""
     if coarsest.dtype.kind == "u":
         top = float(np.iinfo(coarsest.dtype).max)
-        windows = [{"min": 0.0, "max": top, "start": 0.0, "end": top}] * coarsest.shape[0]
+        windows = [(0.0, top)] * coarsest.shape[0]
     else:
         finite = coarsest[np.isfinite(coarsest)]
-        low, high = (float(v) for v in np.percentile(finite, [0.5, 99.5])) if finite.size else (0.0, 1.0)
-        windows = [{"min": low, "max": high, "start": low, "end": high}]
-    labels = attrs.get("labels", [attrs["source"]])
-    colors = attrs.get("colors", ["FFFFFF"])
-    return {"channels": [{"label": label, "color": color, "window": window, "active": True}
-                         for label, color, window in zip(labels, colors, windows)]}
+        windows = [tuple(float(v) for v in np.percentile(finite, [0.5, 99.5])) if finite.size else (0.0, 1.0)]
+    return {"channels": [{"label": label, "color": color, "active": True,
+                          "window": {"min": low, "max": high, "start": low, "end": high}}
+                         for label, color, (low, high) in zip(product.labels, product.colors, windows)]}
 
 
-def write_pyramid(archive, path: str, level0: da.Array, *, pitch_mm: float, origin_mm, chunk: int,
-                  attrs: dict, progress=None) -> int:
-    """Write the image group ``path``: ``level0`` (dask, (c,) y, x) and its halved levels, block by block,
-    then its attributes (NGFF ``ome``, and ``attrs`` under ``paintscan``).
+def write_pyramid(archive, product: Product, *, pitch_mm: float, origin_mm, chunk: int, progress=None) -> int:
+    """Write the image group ``ome/NAME`` of ``product``: level 0 and its halved levels, block by block,
+    then its attributes (NGFF ``ome``, and the product's under ``paintscan``).
 
     Skips the blocks already marked written (a resumed stage). Returns the number of levels.
     """
+    path, level0 = f"{GROUP}/{product.name}", product.level0
     channels = level0.shape[0] if level0.ndim == 3 else None
     shapes = ngff.level_shapes(level0.shape[-2:], chunk)
     ngff.declare_levels(archive, path, shapes, dtype=level0.dtype, chunk=chunk, channels=channels)
@@ -178,9 +195,8 @@ def write_pyramid(archive, path: str, level0: da.Array, *, pitch_mm: float, orig
                 source = _halved(group[str(level - 1)], chunk)
             store_blocks(source, archive, f"{path}/{level}", progress=progress)
     coarsest = group[str(len(shapes) - 1)][...]
-    omero = _omero(attrs, coarsest if channels is not None else coarsest[None])
-    ome = ngff.multiscales_attrs(path.rsplit("/", 1)[-1], shapes, pitch_mm=pitch_mm, origin_mm=origin_mm,
-                                 channels=channels, metadata=DOWNSCALING_METADATA, omero=omero)
-    ngff.set_attributes(archive, path, {"ome": ome, "paintscan": {k: v for k, v in attrs.items()
-                                                                  if k not in ("labels", "colors")}})
+    omero = _omero(product, coarsest if channels is not None else coarsest[None])
+    ome = ngff.multiscales_attrs(product.name, shapes, pitch_mm=pitch_mm, origin_mm=origin_mm, channels=channels,
+                                 metadata=DOWNSCALING_METADATA, omero=omero)
+    ngff.set_attributes(archive, path, {"ome": ome, "paintscan": product.attrs})
     return len(shapes)
