@@ -28,8 +28,8 @@ from conftest import CHUNK, RUN_OPTIONS, assert_same_pyramids
 from test_resume import KILL_BEFORE_WRITE
 
 PYRAMID_CHUNK = 128
-"""Levels of 263 x 300, 132 x 150 and 66 x 75 px in chunks of 128 px: ragged last chunks (7, 4 and 22 px wide) on
-the first two levels."""
+"""Levels of 263 x 300, 132 x 150 and 66 x 75 px in chunks of 128 px: ragged last chunks on the first two levels
+(7 x 44 and 4 x 22 px)."""
 OVERRIDES = [f"ingest.chunk={CHUNK}", f"estimate.chunk={CHUNK}", f"pyramids.chunk={PYRAMID_CHUNK}"]
 CHANNELS = {"colour": 3, "albedo": None, "normal_map": 3, "height": None}
 
@@ -50,10 +50,15 @@ def _levels(archive, name):
     return [(np.asarray(image.data), image.scale, image.translation) for image in multiscales.images]
 
 
-def _decoded(codes):
-    """Codes -> values in [0, 1] (NaN for code 0), from the group's CF packing as a reader would apply it."""
-    top = np.iinfo(codes.dtype).max
-    return np.where(codes == 0, np.nan, (codes.astype(np.float64) - 1) / (top - 1))
+def _decoded(codes, packing):
+    """Codes -> values, NaN for the fill code, by a CF packing (a group's ``paintscan.encoding``)."""
+    assert packing["dtype"] == codes.dtype.name
+    values = codes * packing["scale_factor"] + packing["add_offset"]
+    return np.where(codes == packing["_FillValue"], np.nan, values)
+
+
+def _attrs(archive, name):
+    return zarr.open_group(str(archive / "ome" / name), mode="r").attrs["paintscan"]
 
 
 def _numpy_halve(values):
@@ -85,16 +90,20 @@ def test_level_zero_is_the_archive_product(archive):
     expected = products.colour(ds).transpose("colour_channel", "y", "x").values
     assert colour.dtype == np.uint8 and colour.shape == expected.shape
     assert np.array_equal(colour == 0, np.isnan(expected))
-    assert np.nanmax(np.abs(_decoded(colour) - expected)) <= 0.5 / 254 + 1e-7  # half a code, float32 product
+    decoded = _decoded(colour, _attrs(archive, "colour")["encoding"])
+    assert np.nanmax(np.abs(decoded - expected)) <= 0.5 / 254 + 1e-7  # half a code, float32 product
     # the archive's own 8-bit sRGB (from the unpacked reflectance): within both roundings, 1/255 together,
     # plus the reflectance packing (2^-16, times the sRGB slope 12.92 at most: 0.05 of a code)
     rgb = ds.rgb.transpose("rgb_channel", "y", "x").values.astype(np.float64)
     covered = colour != 0
-    assert np.max(np.abs(_decoded(colour) * 255 - rgb)[covered]) <= 1.05
+    assert np.max(np.abs(decoded * 255 - rgb)[covered]) <= 1.05
     normal_map = _levels(archive, "normal_map")[0][0]
     normal = ds.normal.transpose("component", "y", "x").values
     assert np.array_equal(normal_map == 0, np.isnan(normal))
-    assert np.nanmax(np.abs(2 * _decoded(normal_map) - 1 - normal)) <= 1 / 254 + 1e-6  # y down, as the archive
+    assert _attrs(archive, "normal_map")["y_axis"] == "down"
+    assert np.nanmax(np.abs(2 * _decoded(normal_map, _attrs(archive, "normal_map")["encoding"]) - 1 - normal)) \
+        <= 1 / 254 + 1e-6  # half a code of (n + 1) / 2, twice
+    assert _attrs(archive, "height")["units"] == "um"
     for name in ("albedo", "height"):
         level0 = _levels(archive, name)[0][0]
         assert level0.dtype == np.float32
@@ -180,7 +189,7 @@ def test_the_kernels_on_tiny_arrays_with_holes_and_odd_sides():
     values[1, 4, 3] = np.nan
     codes = pyramids.encode(values, "uint16")
     assert np.array_equal(codes == 0, np.isnan(values))
-    assert np.nanmax(np.abs(_decoded(codes) - np.clip(values, 0, 1))) <= 0.5 / 65534
+    assert np.nanmax(np.abs(_decoded(codes, pyramids.packing("uint16")) - np.clip(values, 0, 1))) <= 0.5 / 65534
     halved = pyramids.halve(codes)
     mean = _numpy_halve(np.where(codes == 0, np.nan, codes.astype(np.float64)))
     assert halved.shape == (3, 3, 4) and halved[0, 0, 0] == 0
