@@ -19,9 +19,10 @@ Levels halve until the image fits in one ``chunk`` x ``chunk`` px chunk.
 Memory: every task holds one output chunk's input, a 2 ``chunk`` x 2 ``chunk`` px block of the
 level before (float64, 3 channels: 25 MiB at 512 px), or for level 0 one archive chunk of the
 product's source; no level is ever whole in memory. The largest is the colour's level 0:
-``products.colour`` on one 512 px chunk of ``reflectance`` (61 bands) holds about 0.4 GiB, and the stage
-peaked at 1.1 GiB with 2 threads at 2048 px, 0.88 GiB on 4 chunks of it (``benchmarks/pyramids.py``). Each level is written block by block
-with completion markers (``io.blockstore``), from the stored level before, so a killed stage resumes.
+``products.colour`` on one 512 px chunk of ``reflectance`` (61 bands) holds about 0.4 GiB, and with 2
+threads the stage peaked at 1.1 GiB RSS at 2048 px, 0.88 GiB on 4 chunks of it (docs/viewers.md). Each
+level is written block by block with completion markers (``io.blockstore``), from the stored level
+before, so a killed stage resumes.
 """
 
 from __future__ import annotations
