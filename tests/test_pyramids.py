@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import ngff_zarr
 import numpy as np
@@ -27,6 +28,7 @@ from paintscan_dask.stages import pyramids
 from conftest import CHUNK, RUN_OPTIONS, assert_same_pyramids
 from test_resume import KILL_BEFORE_WRITE
 
+ROOT = Path(__file__).resolve().parents[1]
 PYRAMID_CHUNK = 128
 """Levels of 263 x 300, 132 x 150 and 66 x 75 px in chunks of 128 px: ragged last chunks on the first two levels
 (7 x 44 and 4 x 22 px)."""
@@ -201,3 +203,12 @@ def test_the_kernels_on_tiny_arrays_with_holes_and_odd_sides():
     assert ngff.level_shapes((64, 64), 64) == [(64, 64)]
     for module in (pyramids, ngff):
         assert doctest.testmod(module).failed == 0
+
+
+def test_every_example_of_the_viewers_page_runs(archive, tmp_path, monkeypatch):
+    """docs/viewers.md's Python examples, as doctests, on the archive placed where the page says."""
+    (tmp_path / "demo").mkdir()
+    (tmp_path / "demo" / "archive.zarr").symlink_to(archive)
+    monkeypatch.chdir(tmp_path)
+    result = doctest.testfile(str(ROOT / "docs" / "viewers.md"), module_relative=False, report=True)
+    assert result.attempted >= 20 and result.failed == 0
