@@ -98,15 +98,18 @@ def srgb_preview_kernel(reflectance) -> np.ndarray:
     return to_uint8(srgb)
 
 
-def spectra_to_lab(spectra, *, axis: int = -1, illuminant: str = ILLUMINANT) -> np.ndarray:
-    """CIELAB (L* in 0..100) of reflectances along ``axis``, white = perfect diffuser under D65."""
+def xyz_to_lab(xyz, *, illuminant: str = ILLUMINANT) -> np.ndarray:
+    """CIELAB (L* in 0..100) of XYZ (..., 3), white = the perfect diffuser under the illuminant."""
     import colour
 
-    xyz = np.moveaxis(spectra_to_xyz(spectra, axis=axis, illuminant=illuminant), axis, -1)
-    white = white_xyz(illuminant)
-    lab = colour.XYZ_to_Lab(xyz, colour.XYZ_to_xy(white))
     # colour's XYZ_to_Lab takes the white's chromaticity and assumes Y_white = 1, as here
-    return np.moveaxis(lab, -1, axis)
+    return colour.XYZ_to_Lab(np.asarray(xyz, dtype=np.float64), colour.XYZ_to_xy(white_xyz(illuminant)))
+
+
+def spectra_to_lab(spectra, *, axis: int = -1, illuminant: str = ILLUMINANT) -> np.ndarray:
+    """CIELAB (L* in 0..100) of reflectances along ``axis``, white = perfect diffuser under D65."""
+    xyz = np.moveaxis(spectra_to_xyz(spectra, axis=axis, illuminant=illuminant), axis, -1)
+    return np.moveaxis(xyz_to_lab(xyz, illuminant=illuminant), -1, axis)
 
 
 def delta_e2000(spectra_a, spectra_b, *, axis: int = -1, illuminant: str = ILLUMINANT) -> np.ndarray:
