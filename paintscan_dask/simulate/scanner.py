@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from paintscan_dask.kernels.cast_shadow import cast_shadow
+from paintscan_dask.kernels.cook_torrance import CS_OVER_CD, cook_torrance_specular
 from paintscan_dask.model.conventions import (DEFAULT_INCIDENCE_DEG, FULL_SCALE, UM_PER_MM, WAVELENGTH_STEP_NM,
                                              WAVELENGTHS, light_vector, normals_from_gradients, placement_affine)
 from paintscan_dask.model.spectra import camera_sensitivities, illuminant_spd
@@ -18,9 +20,6 @@ WHITE_LAMP = "FL11"
 BLUE_LAMP = "FL3.15"
 """CIE FL3.15 (a daylight fluorescent), seen through the blue filter ``blue_filter``."""
 
-ROUGHNESS_M = 0.06
-CS_OVER_CD = 76.9
-REFRACTIVE_INDEX = 2.5
 HIGHLIGHT_FRACTION = 0.05
 """A pixel is a highlight where the specular signal exceeds this fraction of the diffuse one."""
 
@@ -89,58 +88,6 @@ class Lamp:
         v = (np.arange(r0, r1) - half_r) / half_r
         return ((1 - self.falloff_x * u**2)[None, :] * (1 + self.drift_y * v)[:, None]
                 / (1 + abs(self.drift_y)))
-
-
-def cast_shadow(height_um, direction_xy, halo, *, pitch_um, incidence_deg, max_relief_um):
-    """Cast shadow of the interior of a haloed height tile, by ray marching toward the lamp.
-
-    A pixel is shadowed if the height field rises above the ray leaving it toward
-    the lamp (horizontal direction ``direction_xy`` in pixels, climbing
-    ``pitch_um / tan(incidence)`` um per pixel). Samples between pixels are bilinear.
-
-    Returns a bool array of the interior (``halo`` trimmed from every side).
-    """
-    rise = pitch_um / np.tan(np.deg2rad(incidence_deg))
-    steps = int(np.ceil(max_relief_um / rise))
-    if steps > halo:
-        raise ValueError(f"halo {halo} px is shorter than the shadow reach {steps} px")
-    rows, cols = height_um.shape[0] - 2 * halo, height_um.shape[1] - 2 * halo
-    base = height_um[halo:halo + rows, halo:halo + cols]
-    shadow = np.zeros(base.shape, dtype=bool)
-    for k in range(1, steps + 1):
-        ox, oy = k * direction_xy[0], k * direction_xy[1]
-        ix, iy = int(np.floor(ox)), int(np.floor(oy))
-        fx, fy = ox - ix, oy - iy
-        ahead = 0.0
-        for dy, wy in ((0, 1 - fy), (1, fy)):
-            for dx, wx in ((0, 1 - fx), (1, fx)):
-                if wx * wy > 1e-9:
-                    r, c = halo + iy + dy, halo + ix + dx
-                    ahead = ahead + wx * wy * height_um[r:r + rows, c:c + cols]
-        shadow |= ahead > base + k * rise
-    return shadow
-
-
-def cook_torrance_specular(normal, light, *, m=ROUGHNESS_M, ior=REFRACTIVE_INDEX):
-    """Specular factor F D G / (n . v) of Cook-Torrance for a sensor looking down.
-
-    Beckmann distribution ``D = exp(-tan^2 a / m^2) / (pi m^2 cos^4 a)``, the
-    unpolarised Fresnel term of a dielectric of index ``ior`` and the
-    Cook-Torrance masking term G. Zero where the lamp is behind the surface.
-    """
-    view = np.array([0.0, 0.0, 1.0])
-    half = (light + view) / np.linalg.norm(light + view)
-    n_dot_h = np.clip(np.tensordot(half, normal, 1), 1e-6, 1.0)
-    n_dot_l = np.tensordot(light, normal, 1)
-    n_dot_v = np.clip(normal[2], 1e-6, 1.0)
-    v_dot_h = float(half @ view)
-    cos2 = n_dot_h**2
-    d = np.exp(-(1 - cos2) / (cos2 * m**2)) / (np.pi * m**2 * cos2**2)
-    g = np.minimum(1.0, np.minimum(2 * n_dot_h * n_dot_v / v_dot_h, 2 * n_dot_h * np.clip(n_dot_l, 0, None) / v_dot_h))
-    c = float(half @ light)
-    gg = np.sqrt(ior**2 + c**2 - 1)
-    f = 0.5 * (gg - c) ** 2 / (gg + c) ** 2 * (1 + (c * (gg + c) - 1) ** 2 / (c * (gg - c) + 1) ** 2)
-    return np.where(n_dot_l > 0, f * d * g / n_dot_v, 0.0)
 
 
 class Scanner:
