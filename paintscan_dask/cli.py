@@ -201,6 +201,28 @@ def _system(args) -> None:
                                               indent=1) + "\n")
 
 
+def _light_angles(text: str) -> tuple[float, float]:
+    """``AZIMUTH,INCIDENCE`` in degrees."""
+    values = _angles(text)
+    if len(values) != 2:
+        raise argparse.ArgumentTypeError(f"{text!r}: give AZIMUTH,INCIDENCE in degrees, e.g. 0,30")
+    return values
+
+
+def _render(args) -> None:
+    from paintscan_dask.products import parse_region
+    from paintscan_dask.render import Scene, render
+
+    scene = Scene(illuminant=args.illuminant, azimuth_deg=args.azimuth, incidence_deg=args.incidence,
+                  view_azimuth_deg=args.view[0], view_incidence_deg=args.view[1], roughness=args.roughness,
+                  fresnel_index=args.fresnel_index, specular_ratio=args.specular_ratio, exposure=args.exposure,
+                  normals=args.normals, shadows=not args.no_shadows)
+    region = parse_region(args.region) if args.region else None
+    done = render(args.archive, args.output, scene, region_mm=region, scale=args.scale)
+    log.info("rendered %d x %d px (shadow halo %d px) to %s in %.1f s", *done["shape"], done["halo_px"],
+             args.output, done["seconds"])
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="paintscan", description=(
         "Spectral reflectance, surface normals and height of paintings scanned on a six-band flatbed scanner."))
@@ -332,6 +354,37 @@ def build_parser() -> argparse.ArgumentParser:
     system.add_argument("--figures", metavar="DIR", help="write the MTF plot or the Fig. 6 plot (PNG) here")
     system.add_argument("--json", metavar="FILE", help="write the figures as JSON")
     system.set_defaults(func=_system)
+
+
+    render = commands.add_parser(
+        "render", help="relight the painting (Cook-Torrance, cast shadows) as a 16-bit TIFF or 8-bit PNG",
+        description="Render the archive's reflectance and relief under a distant light: spectral Cook-Torrance "
+                    "with the paper's gloss, cast shadows, CIE 1931 XYZ, sRGB (docs/render.md).")
+    render.add_argument("archive", help="archive (path or catalog name)")
+    render.add_argument("-o", "--output", required=True, help="image to write: .tif/.tiff (16-bit) or .png (8-bit)")
+    render.add_argument("--illuminant", default="D65", metavar="NAME|FILE.csv",
+                        help="CIE illuminant (D65, A, FL11, ...) or a CSV wavelength_nm,power (default: D65)")
+    render.add_argument("--azimuth", type=float, default=270.0, metavar="DEG",
+                        help="light azimuth from +x toward +y (default 270: from the top of the image)")
+    render.add_argument("--incidence", type=float, default=80.0, metavar="DEG",
+                        help="light incidence from the vertical, 0..<90 (default 80, the paper's Figs. 11-12)")
+    render.add_argument("--view", type=_light_angles, default=(0.0, 0.0), metavar="AZIMUTH,INCIDENCE",
+                        help="direction toward the viewer (default 0,0: straight above)")
+    render.add_argument("--roughness", type=float, default=0.06, help="Beckmann roughness m (default 0.06)")
+    render.add_argument("--fresnel-index", type=float, default=2.5, metavar="N",
+                        help="refractive index n of the Fresnel term (default 2.5)")
+    render.add_argument("--specular-ratio", type=float, default=76.9, metavar="CS/CD",
+                        help="specular-to-diffuse ratio c_s/c_d (default 76.9; 0: matte)")
+    render.add_argument("--normals", choices=["height", "photometric"], default="height",
+                        help="normals of the integrated height (default) or the photometric ones")
+    render.add_argument("--no-shadows", action="store_true", help="no cast shadows")
+    render.add_argument("--region", metavar="X0,Y0,X1,Y1", help="render only this region (mm)")
+    render.add_argument("--scale", type=int, default=1, metavar="N",
+                        help="average the render over N x N px blocks (default 1)")
+    render.add_argument("--exposure", type=float, metavar="GAIN",
+                        help="gain on XYZ, where 1 maps a perfect diffuser lit at normal incidence to white "
+                             "(default 1/cos(incidence): a flat white under the light is white)")
+    render.set_defaults(func=_render)
 
     demo = commands.add_parser("demo", help="simulate a small painting and run everything on it",
                                description="Simulate a small painting and run every stage on it.")

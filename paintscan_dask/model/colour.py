@@ -38,10 +38,16 @@ def xyz_weights(illuminant: str = ILLUMINANT) -> np.ndarray:
     >>> round(float(w[:, 1].sum()), 12)
     1.0
     """
-    weights = illuminant_spd(illuminant)[:, None] * colour_matching_functions()
-    weights = weights / weights[:, 1].sum()
+    weights = spectrum_xyz_weights(illuminant_spd(illuminant))
     weights.setflags(write=False)
     return weights
+
+
+def spectrum_xyz_weights(power) -> np.ndarray:
+    """Weights (61, 3) ``E(lambda) xbar(lambda) / sum E ybar`` of a light of relative spectral power ``power``
+    (61,), so that ``XYZ = s @ weights`` gives the perfect diffuser (s = 1) Y = 1."""
+    weights = np.asarray(power, dtype=np.float64)[:, None] * colour_matching_functions()
+    return weights / weights[:, 1].sum()
 
 
 def white_xyz(illuminant: str = ILLUMINANT) -> np.ndarray:
