@@ -53,6 +53,9 @@ MAX_HALO_PX = 1024
 """Longest cast shadow followed (px). The halo is the relief's range times tan(incidence) over the pitch;
 capped here, a 512 px window's height window stays (512 + 2048)^2 px (50 MiB in float64) and its march at
 1024 steps. Longer shadows are cut short, with a warning in the log."""
+MAX_SCALE = 1024
+"""Largest ``scale``: a window holds whole blocks, so it is at least ``scale`` px a side (at 1024, 122 MiB of
+uint16 reflectance)."""
 NORMALS = ("height", "photometric")
 DIMS = {"reflectance": ("wavelength", "y", "x"), "height": ("y", "x"), "normal": ("component", "y", "x")}
 """The archive variables a render reads, with their dims (``docs/archive.md``)."""
@@ -252,8 +255,8 @@ def plan_render(archive, scene: Scene = Scene(), *, region_mm=None, scale: int =
 
     scene = scene.checked()
     weights = cie.spectrum_xyz_weights(illuminant_power(scene.illuminant))
-    if isinstance(scale, bool) or not isinstance(scale, int) or scale < 1:
-        raise PaintscanError(f"scale {scale!r}: give a whole number of pixels, 1 or more")
+    if isinstance(scale, bool) or not isinstance(scale, int) or not 1 <= scale <= MAX_SCALE:
+        raise PaintscanError(f"scale {scale!r}: give a whole number of pixels from 1 to {MAX_SCALE}")
     ds = open_archive(archive, chunks=None)
     needed = ["reflectance", "height"] + (["normal"] if scene.normals == "photometric" else [])
     missing = [name for name in needed if name not in ds]
@@ -297,6 +300,11 @@ def render(archive, out, scene: Scene = Scene(), *, region_mm=None, scale: int =
     start = time.perf_counter()
     plan = plan_render(archive, scene, region_mm=region_mm, scale=scale, window=window)
     writer = write_tiff16 if kind == "tiff16" else write_png8
-    writer(out, plan.shape, plan.strips(), dpi=plan.dpi)
+    partial = out.with_name(out.name + ".part")  # a render stopped half way leaves no image that looks whole
+    try:
+        writer(partial, plan.shape, plan.strips(), dpi=plan.dpi)
+        partial.replace(out)
+    finally:
+        partial.unlink(missing_ok=True)
     return {"shape": plan.shape, "halo_px": plan.halo, "relief_um": plan.relief_um,
             "seconds": time.perf_counter() - start}
