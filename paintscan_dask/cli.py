@@ -213,10 +213,12 @@ def _render(args) -> None:
     from paintscan_dask.products import parse_region
     from paintscan_dask.render import Scene, render
 
-    scene = Scene(illuminant=args.illuminant, azimuth_deg=args.azimuth, incidence_deg=args.incidence,
-                  view_azimuth_deg=args.view[0], view_incidence_deg=args.view[1], roughness=args.roughness,
-                  fresnel_index=args.fresnel_index, specular_ratio=args.specular_ratio, exposure=args.exposure,
-                  normals=args.normals, shadows=not args.no_shadows)
+    given = {"illuminant": args.illuminant, "azimuth_deg": args.azimuth, "incidence_deg": args.incidence,
+             "roughness": args.roughness, "fresnel_index": args.fresnel_index, "specular_ratio": args.specular_ratio,
+             "exposure": args.exposure, "normals": args.normals}
+    if args.view is not None:
+        given.update(view_azimuth_deg=args.view[0], view_incidence_deg=args.view[1])
+    scene = Scene(shadows=not args.no_shadows, **{k: v for k, v in given.items() if v is not None})
     region = parse_region(args.region) if args.region else None
     done = render(args.archive, args.output, scene, region_mm=region, scale=args.scale)
     log.info("rendered %d x %d px (shadow halo %d px) to %s in %.1f s", *done["shape"], done["halo_px"],
@@ -362,20 +364,20 @@ def build_parser() -> argparse.ArgumentParser:
                     "with the paper's gloss, cast shadows, CIE 1931 XYZ, sRGB (docs/render.md).")
     render.add_argument("archive", help="archive (path or catalog name)")
     render.add_argument("-o", "--output", required=True, help="image to write: .tif/.tiff (16-bit) or .png (8-bit)")
-    render.add_argument("--illuminant", default="D65", metavar="NAME|FILE.csv",
+    render.add_argument("--illuminant", metavar="NAME|FILE.csv",
                         help="CIE illuminant (D65, A, FL11, ...) or a CSV wavelength_nm,power (default: D65)")
-    render.add_argument("--azimuth", type=float, default=270.0, metavar="DEG",
+    render.add_argument("--azimuth", type=float, metavar="DEG",
                         help="light azimuth from +x toward +y (default 270: from the top of the image)")
-    render.add_argument("--incidence", type=float, default=80.0, metavar="DEG",
+    render.add_argument("--incidence", type=float, metavar="DEG",
                         help="light incidence from the vertical, 0..<90 (default 80, the paper's Figs. 11-12)")
-    render.add_argument("--view", type=_light_angles, default=(0.0, 0.0), metavar="AZIMUTH,INCIDENCE",
+    render.add_argument("--view", type=_light_angles, metavar="AZIMUTH,INCIDENCE",
                         help="direction toward the viewer (default 0,0: straight above)")
-    render.add_argument("--roughness", type=float, default=0.06, help="Beckmann roughness m (default 0.06)")
-    render.add_argument("--fresnel-index", type=float, default=2.5, metavar="N",
+    render.add_argument("--roughness", type=float, metavar="M", help="Beckmann roughness m (default 0.06)")
+    render.add_argument("--fresnel-index", type=float, metavar="N",
                         help="refractive index n of the Fresnel term (default 2.5)")
-    render.add_argument("--specular-ratio", type=float, default=76.9, metavar="CS/CD",
+    render.add_argument("--specular-ratio", type=float, metavar="CS/CD",
                         help="specular-to-diffuse ratio c_s/c_d (default 76.9; 0: matte)")
-    render.add_argument("--normals", choices=["height", "photometric"], default="height",
+    render.add_argument("--normals", choices=["height", "photometric"],
                         help="normals of the integrated height (default) or the photometric ones")
     render.add_argument("--no-shadows", action="store_true", help="no cast shadows")
     render.add_argument("--region", metavar="X0,Y0,X1,Y1", help="render only this region (mm)")

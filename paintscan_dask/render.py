@@ -6,10 +6,10 @@ its height with a halo as wide as the longest shadow (``shadow_halo``) and, with
 its normals, straight from the archive, and returns its tile of the image. A row of windows is computed
 at a time (in parallel) and streamed to the writer (``io.image_writers``) before the next one starts.
 
-Memory is bounded by the window, not the painting: per running task one window of reflectance (61
-float64 values per pixel, 128 MiB at 512 x 512 px) and its height window (``halo`` px wider on every
-side), plus one row of finished tiles (3 float32 values per pixel of the output's width) and the
-writer's row of TIFF tiles.
+Memory is bounded by the window, not the painting: per running task one window of reflectance as stored
+(uint16, 32 MiB at 512 x 512 px; ``DecodedWindow`` turns it into float32 64 rows at a time), its height
+window (``halo`` px wider on every side) and a few float64 planes of the window; plus one row of
+finished tiles (3 float32 values per pixel of the output's width) and the writer's row of tiles.
 
 From radiance to code values: ``kernels.rendering`` gives CIE XYZ with Y = 1 for the perfect diffuser
 lit at normal incidence; the exposure multiplies it (by default ``1 / cos(incidence)``, so a flat
@@ -239,7 +239,10 @@ class Render:
             r1 = min(r0 + wr, y0 + rows)
             parts = dask.compute(*[tile(r0, r1, c0, min(c0 + wc, x0 + cols)) for c0 in range(x0, x0 + cols, wc)],
                                  scheduler="threads")
-            yield np.concatenate(parts, axis=1)
+            strip = np.concatenate(parts, axis=1)
+            del parts
+            yield strip
+            del strip  # the writer has it: hold nothing while the next row is computed
 
 
 def plan_render(archive, scene: Scene = Scene(), *, region_mm=None, scale: int = 1, window=None) -> Render:

@@ -161,3 +161,21 @@ def test_cli_bad_illuminant_is_one_line_exit_2(full_run, tmp_path):
     assert result.returncode == 2
     assert result.stderr.startswith("paintscan: error: illuminant 'D6S': neither a CSV file")
     assert result.stderr.count("\n") == 1 and not out.exists()
+
+
+def test_cli_options_reach_the_scene(full_run, tmp_path):
+    ds = xr.open_zarr(full_run.archive)
+    region = (float(ds.x[20]), float(ds.y[30]), float(ds.x[140]), float(ds.y[120]))
+    subprocess.run(paintscan_command("-q", "render", full_run.archive, "-o", tmp_path / "cli.tif", "--illuminant", "A",
+                                     "--azimuth", "30", "--incidence", "70", "--view", "200,20", "--roughness", "0.1",
+                                     "--fresnel-index", "1.5", "--specular-ratio", "20", "--normals", "photometric",
+                                     "--no-shadows", "--region", ",".join(map(str, region)), "--scale", "2",
+                                     "--exposure", "2"), check=True)
+    scene = Scene(illuminant="A", azimuth_deg=30, incidence_deg=70, view_azimuth_deg=200, view_incidence_deg=20,
+                  roughness=0.1, fresnel_index=1.5, specular_ratio=20, normals="photometric", shadows=False, exposure=2)
+    render(full_run.archive, tmp_path / "api.tif", scene, region_mm=region, scale=2)
+    expected = tifffile.imread(tmp_path / "api.tif")
+    assert expected.shape == (46, 61, 3)
+    np.testing.assert_array_equal(tifffile.imread(tmp_path / "cli.tif"), expected)
+    render(full_run.archive, tmp_path / "default.tif", Scene(), region_mm=region, scale=2)
+    assert not np.array_equal(tifffile.imread(tmp_path / "default.tif"), expected)

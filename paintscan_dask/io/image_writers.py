@@ -27,11 +27,23 @@ PNG_LEVEL = 6
 """zlib level of the PNG stream (the zlib default)."""
 
 
+CODE_BLOCK_ROWS = 64
+"""Rows of a strip turned into code values at a time: the float64 temporaries stay 12 MiB at 8192 px wide."""
+
+
 def to_codes(encoded, dtype) -> np.ndarray:
-    """Integer code values of gamma-encoded values in [0, 1]: ``rint(v * max)``, NaN -> 0."""
+    """Integer code values of gamma-encoded values in [0, 1]: ``rint(v * max)``, NaN -> 0, ``CODE_BLOCK_ROWS``
+    rows at a time."""
     top = np.iinfo(dtype).max
-    v = np.nan_to_num(np.asarray(encoded, dtype=np.float64), nan=0.0)
-    return np.rint(np.clip(v, 0.0, 1.0) * top).astype(dtype)
+    encoded = np.asarray(encoded)
+    out = np.empty(encoded.shape, dtype)
+    for r0 in range(0, encoded.shape[0], CODE_BLOCK_ROWS):
+        v = np.array(encoded[r0:r0 + CODE_BLOCK_ROWS], dtype=np.float64)
+        np.nan_to_num(v, copy=False, nan=0.0)
+        np.clip(v, 0.0, 1.0, out=v)
+        v *= top
+        out[r0:r0 + CODE_BLOCK_ROWS] = np.rint(v, out=v)
+    return out
 
 
 def _tiff_tiles(shape, strips, tile):
@@ -53,6 +65,7 @@ def _tiff_tiles(shape, strips, tile):
                     out[:filled, :min(tile, cols - c0)] = band[:filled, c0:c0 + tile]
                     yield out
                 done, filled = done + filled, 0
+        del strip  # before the next strip is computed
     if done != rows:
         raise ValueError(f"strips held {done + filled} rows, the image {rows}")
 
@@ -98,6 +111,7 @@ def write_png8(path, shape, strips, *, dpi: float | None = None) -> None:
             data = compressor.compress(_sub_filtered(codes))
             if data:
                 f.write(_png_chunk(b"IDAT", data))
+            del strip, codes  # before the next strip is computed
         if written != rows:
             raise ValueError(f"strips held {written} rows, the image {rows}")
         f.write(_png_chunk(b"IDAT", compressor.flush()))
