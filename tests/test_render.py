@@ -20,7 +20,7 @@ from paintscan_dask.kernels.cook_torrance import cook_torrance_specular, fresnel
 from paintscan_dask.kernels.rendering import cook_torrance_xyz, render_tile
 from paintscan_dask.model.colour import spectrum_xyz_weights, xyz_weights
 from paintscan_dask.model.conventions import light_vector
-from paintscan_dask.render import Scene, illuminant_power, render
+from paintscan_dask.render import Scene, illuminant_power, plan_render, render
 
 FLAT = np.array([0.0, 0.0, 1.0])
 
@@ -126,6 +126,16 @@ def test_tiled_render_equals_whole(full_run, whole, tmp_path):
     assert np.abs(tiled.astype(np.int64) - whole).max() <= 1
     inside = whole[80:180, 80:220]
     assert (inside == 0).all(axis=-1).mean() > 0.05 and np.percentile(inside, 90) > 10000  # shadows and light
+
+
+def test_windows_decode_as_xarray_does(full_run):
+    plan = plan_render(full_run.archive, Scene(normals="photometric"))
+    ds = xr.open_zarr(full_run.archive)
+    for name in ("reflectance", "normal"):
+        window = np.asarray(plan._read(name, (slice(None), slice(100, 250), slice(30, 170))))
+        expected = ds[name][:, 100:250, 30:170].values
+        assert window.dtype == np.float32 and np.isnan(expected).any()  # the fill value is decoded too
+        np.testing.assert_array_equal(window, expected.astype(np.float32))
 
 
 def test_region_is_the_crop_and_png_the_tiff_in_8_bits(full_run, whole, tmp_path):
