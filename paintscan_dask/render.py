@@ -4,7 +4,8 @@ The dask layer of ``kernels.rendering``: the painting (or a region of it, ``prod
 cut into windows of whole reflectance chunks; each window is one dask task that reads its reflectance,
 its height with a halo as wide as the longest shadow (``shadow_halo``) and, with photometric normals,
 its normals, straight from the archive, and returns its tile of the image. A row of windows is computed
-at a time (in parallel) and streamed to the writer (``io.image_writers``) before the next one starts.
+at a time (in parallel) and streamed to the writer (``io.tiff_from_strips``, ``exports.png``) before the
+next one starts.
 
 Memory is bounded by the window, not the painting: per running task one window of reflectance as stored
 (uint16, 32 MiB at 512 x 512 px; ``DecodedWindow`` turns it into float32 64 rows at a time), its height
@@ -20,6 +21,7 @@ D65 the image takes the light's colour, as a daylight-balanced photograph would.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
@@ -31,6 +33,7 @@ import numpy as np
 import xarray as xr
 import zarr
 
+from paintscan_dask import __version__
 from paintscan_dask.errors import PaintscanError
 from paintscan_dask.kernels.cast_shadow import shadow_reach_px
 from paintscan_dask.kernels.cook_torrance import CS_OVER_CD, REFRACTIVE_INDEX, ROUGHNESS_M
@@ -201,9 +204,14 @@ class Render:
     def shape(self) -> tuple[int, int]:
         return tuple(-(-n // self.scale) for n in self.size)
 
-    @property
-    def dpi(self) -> float:
-        return 25.4 / (self.pitch_mm * self.scale)
+    def description(self) -> dict:
+        """What the image shows, as its file records it (JSON in the TIFF's ImageDescription, the PNG's Comment)."""
+        scene = {name: getattr(self.scene, name) for name in self.scene.__dataclass_fields__}
+        return {"paintscan_render": 1, "software": f"paintscan {__version__}",
+                "painting": self.dataset.attrs.get("painting"), "scene": scene, "scale": self.scale,
+                "first_pixel_rc": list(self.origin), "pixel_size_mm": self.pitch_mm * self.scale,
+                "shadow_halo_px": self.halo, "encoding": "sRGB (IEC 61966-2-1), no white balance; "
+                "XYZ x exposure, Y = 1 for the perfect diffuser lit at normal incidence"}
 
     def _read(self, name: str, index: tuple) -> "DecodedWindow":
         return DecodedWindow(self.stores[name][index], self.dataset[name].encoding)
@@ -292,7 +300,8 @@ def render(archive, out, scene: Scene = Scene(), *, region_mm=None, scale: int =
 
     Parameters as ``plan_render``. Returns what was done: ``shape``, ``halo_px``, ``relief_um``, ``seconds``.
     """
-    from paintscan_dask.io.image_writers import write_png8, write_tiff16
+    from paintscan_dask.exports.png import FILTER_SUB, write_png
+    from paintscan_dask.io.tiff_from_strips import code_strips, write_tiff16
 
     out = Path(out)
     kind = FORMATS.get(out.suffix.lower())
@@ -302,10 +311,15 @@ def render(archive, out, scene: Scene = Scene(), *, region_mm=None, scale: int =
         raise PaintscanError(f"{out}: the folder {out.parent} does not exist")
     start = time.perf_counter()
     plan = plan_render(archive, scene, region_mm=region_mm, scale=scale, window=window)
-    writer = write_tiff16 if kind == "tiff16" else write_png8
+    size_mm, description = plan.pitch_mm * plan.scale, json.dumps(plan.description())
     partial = out.with_name(out.name + ".part")  # a render stopped half way leaves no image that looks whole
     try:
-        writer(partial, plan.shape, plan.strips(), dpi=plan.dpi)
+        if kind == "tiff16":
+            write_tiff16(partial, plan.shape, plan.strips(), pixel_size_mm=size_mm, description=description)
+        else:
+            write_png(partial, code_strips(plan.strips(), np.uint8), height=plan.shape[0],
+                      width=plan.shape[1], pixel_size_mm=size_mm, dtype=np.uint8, filter_type=FILTER_SUB,
+                      text={"Software": f"paintscan {__version__}", "Comment": description})
         partial.replace(out)
     finally:
         partial.unlink(missing_ok=True)

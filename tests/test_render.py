@@ -4,6 +4,7 @@ by tifffile and Pillow."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 
 import colour
@@ -114,8 +115,11 @@ def whole(full_run, tmp_path_factory):
     """The painting rendered in one window, read back by tifffile."""
     path = tmp_path_factory.mktemp("render") / "whole.tif"
     done = render(full_run.archive, path, SCENE, window=(1000, 1000))
-    image = tifffile.imread(path)
+    with tifffile.TiffFile(path) as tif:
+        image = tif.asarray()
+        recorded = json.loads(tif.pages[0].description)
     assert image.shape == (263, 300, 3) and image.dtype == np.uint16
+    assert recorded["scene"]["exposure"] == 1.0 and recorded["shadow_halo_px"] == done["halo_px"]
     assert done["halo_px"] > 64  # longer than the tiled render's windows below
     return image
 
@@ -146,6 +150,7 @@ def test_region_is_the_crop_and_png_the_tiff_in_8_bits(full_run, whole, tmp_path
     render(full_run.archive, tmp_path / "whole.png", SCENE, window=(1000, 1000))
     with Image.open(tmp_path / "whole.png") as png:
         assert png.mode == "RGB" and png.size == (300, 263)
+        assert json.loads(png.text["Comment"])["scene"]["incidence_deg"] == 80.0
         eight = np.asarray(png)
     assert np.abs(eight - whole * (255 / 65535)).max() <= 0.5 + 0.5 * 255 / 65535
 

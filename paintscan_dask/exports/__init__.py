@@ -18,7 +18,7 @@ from paintscan_dask.exports import layers
 from paintscan_dask.exports.blocks import strips
 from paintscan_dask.exports.envi import write_bsq, write_header
 from paintscan_dask.exports.ply import write_ply_mesh
-from paintscan_dask.exports.png import write_png16
+from paintscan_dask.exports.png import write_png
 from paintscan_dask.exports.tiff import gdal_band_metadata, gdal_nodata_nan, srgb_icc_profile, write_tiff
 from paintscan_dask.model import colour as cie
 from paintscan_dask.parameters import check_choice
@@ -61,10 +61,10 @@ def _normals(ds, path, region_mm, scale, *, y_up):
     size = layers.pixel_size_mm(ds, scale)
     with _replaced(path) as (part,):
         if path.suffix.lower() in PNG:
-            write_png16(part, (rows for _, rows in strips(codes.data)), height=codes.sizes["y"],
-                        width=codes.sizes["x"], pixel_size_mm=size,
-                        text={"Description": normals_convention(y_up), "Software": info["software"],
-                              "Comment": json.dumps(info)})
+            write_png(part, (rows for _, rows in strips(codes.data)), height=codes.sizes["y"],
+                      width=codes.sizes["x"], pixel_size_mm=size,
+                      text={"Description": normals_convention(y_up), "Software": info["software"],
+                            "Comment": json.dumps(info)})
         else:
             write_tiff(part, codes, metadata=info, pixel_size_mm=size, photometric="rgb")
 
