@@ -24,6 +24,8 @@ from paintscan_dask.model.colour import ILLUMINANT
 from paintscan_dask.model.conventions import WAVELENGTHS
 
 POINT_KINDS = ("spectro", "laser")
+MAX_RENDER_PX = 4096 * 4096
+"""The largest image ``render`` returns in memory (48 MiB of float32 sRGB); larger ones go to a file."""
 
 
 @xr.register_dataset_accessor("paintscan")
@@ -153,3 +155,39 @@ class PaintscanAccessor:
                 estimated = [float(self.height_profile((xi, yi), (xi, yi))[0]) for xi, yi in zip(x, y)]
                 data["estimated"] = ("point", np.asarray(estimated), dict(ds.height.attrs))
         return xr.Dataset(data, coords=coords, attrs={"kind": kind})
+
+    def _source(self) -> str:
+        source = self._ds.encoding.get("source")
+        if source is None:
+            raise PaintscanError("this dataset was not opened from an archive (xarray.open_zarr(path)); "
+                                 "render and export read the archive itself")
+        return source
+
+    def render(self, out=None, *, region_mm=None, scale: int = 1, **scene):
+        """The painting relit (``paintscan_dask.render``; ``scene`` takes the fields of ``render.Scene``:
+        ``illuminant``, ``azimuth_deg``, ``incidence_deg``, ``roughness``, ...). With ``out`` (.tif, .png) the
+        image is written tile by tile and what was done is returned; without, the sRGB image (y, x, rgb)
+        in [0, 1] is returned, for a region or scale that fits in memory (``MAX_RENDER_PX``)."""
+        from paintscan_dask.render import Scene, plan_render, render
+
+        scene = Scene(**scene)
+        if out is not None:
+            return render(self._source(), out, scene, region_mm=region_mm, scale=scale)
+        plan = plan_render(self._source(), scene, region_mm=region_mm, scale=scale)
+        if plan.shape[0] * plan.shape[1] > MAX_RENDER_PX:
+            raise PaintscanError(f"a render of {plan.shape[0]} x {plan.shape[1]} px is too large to return; give "
+                                 "a region_mm, a larger scale, or an out file")
+        image = np.concatenate(list(plan.strips()), axis=0)
+        r0, c0 = plan.origin
+        pitch = plan.pitch_mm
+        y = self._ds.y.values[r0:r0 + plan.size[0]][::scale] + pitch * (scale - 1) / 2
+        x = self._ds.x.values[c0:c0 + plan.size[1]][::scale] + pitch * (scale - 1) / 2
+        return xr.DataArray(image, dims=("y", "x", "rgb_channel"),
+                            coords={"y": y[:image.shape[0]], "x": x[:image.shape[1]], "rgb_channel": ["R", "G", "B"]},
+                            name="render", attrs={"long_name": "sRGB render", "units": "1", **plan.description()["scene"]})
+
+    def export(self, what: str, path, **options):
+        """Write one export (``paintscan_dask.exports.export``: normals, height, colour, mesh, reflectance)."""
+        from paintscan_dask.exports import export
+
+        return export(self._ds, what, path, **options)

@@ -145,3 +145,18 @@ def test_open_archive_finds_a_catalog_name_beside_a_folder_of_that_name(full_run
     (tmp_path / "catalog.yaml").write_text(yaml.safe_dump({"other": {"archive": "demo/archive.zarr"}}))
     with pytest.raises(ArchiveError, match="demo: not an archive"):
         open_archive("demo")
+
+
+def test_render_in_memory_is_the_rendered_file_and_export_writes_a_readable_file(ds, tmp_path):
+    import tifffile
+
+    region = (2.0, 3.0, 6.0, 6.5)
+    image = ds.paintscan.render(region_mm=region, scale=2, incidence_deg=70.0)
+    done = ds.paintscan.render(tmp_path / "r.tif", region_mm=region, scale=2, incidence_deg=70.0)
+    codes = tifffile.imread(tmp_path / "r.tif")
+    assert codes.shape == image.shape == (*done["shape"], 3)
+    assert np.abs(codes / 65535.0 - np.nan_to_num(image.values)).max() <= 0.5 / 65535 + 1e-7
+    part = products.select_region(ds, region)
+    assert float(image.x[0]) == pytest.approx(float(part.x[:2].mean()))
+    height = tifffile.imread(ds.paintscan.export("height", tmp_path / "h.tif", region_mm=region))
+    np.testing.assert_array_equal(height, part.height.values)

@@ -36,7 +36,7 @@ def test_demo_writes_a_complete_archive_and_says_where(tmp_path):
     assert "Table 1" in report and "normal error mean (deg)" in report
     share = re.search(r"share of the painting with a normal \(%\)</td><td>([0-9.]+)</td>", report)
     assert share and 90 < float(share.group(1)) <= 100 and len(share.group(1).split(".")[1]) == 3
-    assert report.count("<img") >= 6  # colour, Fig. 8, Fig. 9, Fig. 10, the MTF, Fig. 6
+    assert report.count("<img") >= 7  # colour, Fig. 8, Fig. 9, Fig. 10, the MTF, Fig. 6, Fig. 11
     assert "resolution at MTF 10 % (LW/PH" in report and "distortion: largest corner shift (px)" in report
     ds = open_archive(archive)
     for name in ("affine", "valid", "normal", "albedo", "reflectance", "rgb", "height"):

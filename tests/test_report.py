@@ -155,8 +155,9 @@ def test_the_page_states_what_it_shows(full_run, page):
         assert f"<td>{stage}</td><td>complete</td>" in text
     assert "normal error mean (deg)</td><td>" in text and "<td>9.77</td>" in text  # Table 1 beside the paper
     sources = re.findall(r'<img src="([^"]{0,30})', text)
-    assert len(sources) == 5 and all(s.startswith("data:image/png;base64,") for s in sources)
-    assert len(re.findall(r"<figcaption>", text)) == 5 and "µm" in text and "mm" in text
+    assert len(sources) == 6 and all(s.startswith("data:image/png;base64,") for s in sources)
+    assert len(re.findall(r"<figcaption>", text)) == 6 and "µm" in text and "mm" in text
+    assert "<h2>Relit (Figs. 11-12)</h2>" in text
     n_spectro, n_laser = ds.sizes["spectro_point"], ds.sizes["laser_point"]
     assert re.findall(r"<tr><td>(\d+)</td><td>[0-9.]+</td>", text) == [str(i + 1) for i in range(n_spectro)]
     assert re.findall(r"<tr><td>(L\d+)</td>", text) == [f"L{i + 1}" for i in range(n_laser)]
@@ -197,7 +198,7 @@ def test_the_page_loads_in_headless_chromium(page, tmp_path):
             browser.close()
     assert not problems, problems
     assert set(requests) <= {"file", "data"}  # self-contained
-    assert len(images) == 5
+    assert len(images) == 6
     for complete, width, height, shown, declared in images:
         assert complete and width > 0 and height > 0  # decoded, not broken
         assert shown == int(declared) == round(width * 96 / DPI)  # at its own size: the fonts stay >= 9 pt
@@ -238,7 +239,7 @@ def test_the_report_shows_the_scanner_rows_and_the_held_out_check(full_run, tmp_
     rows = system_rows(scanset)
     assert f"resolution: MTF50 (cycles/px, slanted edge)</td><td>{rows['mtf50_cy_px']:.4g}</td>" in text
     assert f"mean corner shift (px)</td><td>{rows['distortion_mean_px']:.4g}</td><td>0</td>" in text
-    assert "<td>4905</td>" in text and len(re.findall(r"<figcaption>", text)) == 7
+    assert "<td>4905</td>" in text and len(re.findall(r"<figcaption>", text)) == 8
     for score in scores:
         assert f"<td>90</td><td>{score.lamp}</td><td>{100 * score.median_relative_error:.1f}</td>" in text
     with pytest.raises(ArchiveError, match="no holdout.json"):

@@ -32,6 +32,9 @@ PAPER_TABLE1 = {  # the seed paper's Table 1, scanner column (Tominaga et al., T
     "reflectance_rmse": 0.0275, "normal_mean_deg": 9.77, "normal_max_deg": 86.55, "normal_min_deg": 0.0017,
     "height_mean_um": 14.33, "height_max_um": 164.6,
 }
+CLOSE_UP_PX = 384
+"""Side (px) of the full-resolution close-up render, the paper's Fig. 12; shown for paintings at least
+twice as large."""
 PAPER_SYSTEM = {"limiting_resolution_lw_ph": 4905, "distortion_mean_px": 0.0, "distortion_max_px": 0.0}
 """The paper's system evaluation of its scanner: 4905 LW/PH at a picture height of 200 mm, no distortion."""
 ROW_NAMES = {
@@ -158,6 +161,35 @@ def _system(ds) -> tuple[dict, str]:
              if key in names and value is not None}
     section = ("<h2>The scanner (system evaluation)</h2>" + "".join(figures)) if figures else ""
     return table, section
+
+
+def _renders(ds, grid) -> str:
+    """The painting relit as in the paper's Figs. 11-12: the whole extent, and a close-up of its middle
+    at full resolution (``render.Scene``'s defaults: the paper's light at 80 degrees incidence)."""
+    from paintscan_dask.evaluation.map_figure import plot_colour_map
+    from paintscan_dask.render import Scene
+
+    scene = Scene()
+    pitch = grid.pitch_mm
+    whole = (grid.x0 * pitch, grid.y0 * pitch, (grid.x1 - 1) * pitch, (grid.y1 - 1) * pitch)
+    side = CLOSE_UP_PX * pitch / 2
+    cx, cy = (whole[0] + whole[2]) / 2, (whole[1] + whole[3]) / 2
+    views = [(whole, grid.factor, "The painting")]
+    if min(grid.x1 - grid.x0, grid.y1 - grid.y0) >= 2 * CLOSE_UP_PX:  # else the whole is shown at full size
+        views.append(((cx - side, cy - side, cx + side, cy + side), 1, "Its middle at full resolution"))
+    figures = []
+    for region, scale, what in views:
+        image = ds.paintscan.render(region_mm=region, scale=scale)
+        step = pitch * scale
+        extent = (float(image.x[0]) - step / 2, float(image.x[-1]) + step / 2,
+                  float(image.y[-1]) + step / 2, float(image.y[0]) - step / 2)
+        figures.append(_figure(plot_colour_map(np.nan_to_num(image.values), extent),
+                               f"{what}, rendered from the estimated reflectance and height (spectral "
+                               f"Cook-Torrance, roughness {scene.roughness}, Fresnel index {scene.fresnel_index}, "
+                               f"c<sub>s</sub>/c<sub>d</sub> {scene.specular_ratio}; cast shadows) under "
+                               f"{scene.illuminant} at {scene.incidence_deg:g} degrees incidence from azimuth "
+                               f"{scene.azimuth_deg:g} degrees (docs/render.md).", what.lower()))
+    return "<h2>Relit (Figs. 11-12)</h2><div class='side'>" + "".join(figures) + "</div>"
 
 
 def _holdout(path) -> str:
@@ -335,6 +367,8 @@ def write_report(archive, output, *, truth=None, holdout=None) -> Path:
         sections.append(_normals(ds, grid))
     if "height" in ds:
         sections.append(_height(ds, truth_ds, grid))
+    if "height" in ds and "reflectance" in ds:
+        sections.append(_renders(ds, grid))
     if holdout is not None:
         sections.append(_holdout(holdout))
     page = (f"<!doctype html><html lang='en'><head><meta charset='utf-8'>"
