@@ -1,12 +1,12 @@
 """How fast a conservator's queries are on an archive, and which reflectance layout serves them (run by hand).
 
-    python benchmarks/archive_queries.py ARCHIVE [--repeats 3]
-    python benchmarks/archive_queries.py ARCHIVE --layouts --workdir DIR [--repeats 3]
+    python benchmarks/archive_queries.py ARCHIVE --warm SMALL_ARCHIVE [--repeats 3]
+    python benchmarks/archive_queries.py ARCHIVE --warm SMALL_ARCHIVE --layouts --workdir DIR [--repeats 3]
 
 Each query runs in a fresh Python process (nothing cached in memory; the operating system's page cache is
-dropped first where this process may, as root on Linux) and is timed from ``xarray.open_zarr`` to the
-values in memory, imports excluded; the time of ``open_zarr`` (whose first call in a process also loads
-codecs and starts zarr's threads) is reported apart:
+dropped first where this process may, as root on Linux), after the same queries on another, small archive
+(``--warm``), so that the code is loaded and the archive is cold; it is timed from ``xarray.open_zarr`` of the
+archive to the values in memory, and the time of ``open_zarr`` is reported apart:
 
 - ``point``: the spectrum of the pixel nearest the middle of the painting (plain xarray ``sel``);
 - ``spot``: ``ds.paintscan.spectrum`` over a 0.5 mm radius there;
@@ -33,17 +33,22 @@ from pathlib import Path
 
 LAYOUTS = {
     "(61, 512, 512) chunks": {"chunks": (61, 512, 512)},
+    "(16, 512, 512) chunks": {"chunks": (16, 512, 512)},
     "(8, 512, 512) chunks": {"chunks": (8, 512, 512)},
     "(1, 512, 512) chunks": {"chunks": (1, 512, 512)},
+    "(16, 256, 256) chunks": {"chunks": (16, 256, 256)},
+    "(61, 128, 128) chunks": {"chunks": (61, 128, 128)},
     "(61, 512, 512) shards of (1, 512, 512)": {"chunks": (1, 512, 512), "shards": (61, 512, 512)},
-    "(61, 512, 512) shards of (61, 64, 64)": {"chunks": (61, 64, 64), "shards": (61, 512, 512)},
 }
 
 QUERY = textwrap.dedent("""
     import json, sys, time
     import xarray as xr
     import paintscan_dask
-    path, query = sys.argv[1], sys.argv[2]
+    path, query, warm = sys.argv[1], sys.argv[2], sys.argv[3]
+    # the same query on another archive first: the code it runs is loaded and warm, the archive is not
+    w = xr.open_zarr(warm)
+    w.reflectance.isel(x=0, y=0).values, w.reflectance.isel(wavelength=30).values, w.height.isel(x=0).values
     start = time.perf_counter()
     ds = xr.open_zarr(path)
     opened = time.perf_counter()
@@ -70,10 +75,10 @@ def drop_page_cache() -> bool:
         return False
 
 
-def timed(path, query: str) -> tuple[float, float]:
+def timed(path, query: str, warm) -> tuple[float, float]:
     """(open_zarr seconds, query seconds) in a fresh process."""
     drop_page_cache()
-    out = subprocess.run([sys.executable, "-c", QUERY, str(path), query], check=True, capture_output=True,
+    out = subprocess.run([sys.executable, "-c", QUERY, str(path), query, str(warm)], check=True, capture_output=True,
                          text=True).stdout
     result = json.loads(out.strip().splitlines()[-1])
     return result["open"], result["seconds"]
@@ -108,13 +113,14 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--layouts", action="store_true", help="compare reflectance layouts (needs --workdir)")
     parser.add_argument("--workdir", type=Path)
+    parser.add_argument("--warm", type=Path, required=True, help="a small finished archive to warm the code on")
     args = parser.parse_args(argv)
     print(f"page cache dropped before each query: {'yes' if drop_page_cache() else 'no (not root)'}")
     if not args.layouts:
         print("| query | median (s) | min | max | open_zarr median (s) |")
         print("|---|---|---|---|---|")
         for query in ("point", "spot", "band", "crop"):
-            opens, times = zip(*[timed(args.archive, query) for _ in range(args.repeats)])
+            opens, times = zip(*[timed(args.archive, query, args.warm) for _ in range(args.repeats)])
             print(f"| {query} | {statistics.median(times):.3f} | {min(times):.3f} | {max(times):.3f} | "
                   f"{statistics.median(opens):.2f} |")
         return
@@ -129,7 +135,7 @@ def main(argv=None):
     for _ in range(args.repeats):
         for name, path in stores.items():
             for query in ("point", "band"):
-                times[name, query].append(timed(path, query)[1])
+                times[name, query].append(timed(path, query, args.warm)[1])
     print("| layout | point spectrum (s) | 550 nm band (s) | size (GB) | files |")
     print("|---|---|---|---|---|")
     for name, path in stores.items():
