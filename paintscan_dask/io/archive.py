@@ -31,6 +31,11 @@ REFLECTANCE_PACKING = {"dtype": "uint16", "scale_factor": 2.0 ** -15, "add_offse
 ``xarray.open_zarr`` decodes by itself. Codes 0..65534 cover [-0.5, 1.49994] (estimates outside are
 clipped), 65535 is NaN; the rounding is at most 2^-16 = 1.5e-5, against a reflectance RMSE of ~0.025. At
 2048 px (seed 4242) it takes 97 bytes per pixel, against 170 as float32."""
+REFLECTANCE_WAVELENGTHS_PER_CHUNK = 16
+"""Wavelengths in a chunk of ``reflectance`` (a chunk is 16 x 512 x 512 px by default, 8 MiB of codes), so
+that a point spectrum reads four small chunks and a band image a quarter of the cube. Measured on an 8192 px
+archive, page cache dropped (``benchmarks/archive_queries.py``, docs/performance.md): point spectrum
+0.079 s and 550 nm band image 4.0 s, against 0.102 s and 8.3 s with all 61 wavelengths in a chunk."""
 STATUS_COMPLETE = "complete"
 STATUS_INCOMPLETE = "incomplete"
 LOCK_FILE = "paintscan.lock"
@@ -46,6 +51,11 @@ def _quiet():
         for name in (LOCK_FILE, LOG_FILE):
             warnings.filterwarnings("ignore", message=f".*{name} is not recognized.*")
         yield
+
+
+def reflectance_chunks(spatial) -> tuple[int, int, int]:
+    """The Zarr chunk shape of ``reflectance`` (wavelength, y, x) for a (y, x) chunk shape."""
+    return (REFLECTANCE_WAVELENGTHS_PER_CHUNK, *(int(n) for n in spatial))
 
 
 def pack_reflectance(values) -> np.ndarray:

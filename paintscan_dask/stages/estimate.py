@@ -169,6 +169,7 @@ def _declare(archive, painting, spatial, store_aligned, aligned_dtype, *, kernel
                                   warp_stage.aligned_attrs(kernel)),
                       "saturated": (warp_stage.SATURATED_DIMS, lazy((D, L), bool), warp_stage.SATURATED_ATTRS)}
     template = xr.Dataset(variables, coords=normals_stage.COORDS)
-    archive_io.declare(archive, template, {name: v[1].chunksize for name, v in variables.items()},
-                       packing={"reflectance": archive_io.REFLECTANCE_PACKING})
+    chunks = {name: v[1].chunksize for name, v in variables.items()}
+    chunks["reflectance"] = archive_io.reflectance_chunks(chunks["reflectance"][1:])
+    archive_io.declare(archive, template, chunks, packing={"reflectance": archive_io.REFLECTANCE_PACKING})
     reflectance_stage.declare_rgb(archive, spatial)

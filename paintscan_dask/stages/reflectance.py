@@ -258,7 +258,8 @@ def run(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, noise=
                            method=method, prior=prior, noise=noise, noise_dof=noise_dof, min_shading=min_shading)
     template = xr.Dataset({"reflectance": (("wavelength", "y", "x"), estimate,
                                            reflectance_attrs(method, prior, noise, noise_dof))})
-    archive_io.declare(archive, template, {"reflectance": stored_chunks(estimate.chunks)},
+    chunks = archive_io.reflectance_chunks(stored_chunks(estimate.chunks)[1:])
+    archive_io.declare(archive, template, {"reflectance": chunks},
                        packing={"reflectance": archive_io.REFLECTANCE_PACKING})
     codes = da.map_blocks(archive_io.pack_reflectance, estimate, dtype=np.uint16)
     store_blocks(codes, archive, "reflectance", progress=progress)
