@@ -48,10 +48,23 @@ def test_the_held_out_scan_set_lacks_one_direction_and_shares_the_files(full_run
         holdout.holdout_scanset(full_run.scanset, 10.0, tmp_path / "none")
 
 
-def test_estimates_that_saw_the_direction_predict_it_closely(full_run):
+def test_estimates_that_saw_the_direction_predict_it_closely(full_run, tmp_path):
     """The archive against itself: the model that fitted these scans must reproduce them (1.8-1.9 % median
     on this painting, against 6.1 % for direction 45 held out), the floor under the held-out comparison."""
-    scores = holdout.compare(full_run.archive, full_run.archive, 45.0)
+    import xarray as xr
+    import zarr
+
+    from paintscan_dask import products
+
+    scores = holdout.compare(full_run.archive, full_run.archive, 45.0, error_map=tmp_path / "errors.zarr")
+    errors = zarr.open_array(str(tmp_path / "errors.zarr"), mode="r")[...]
+    ds = xr.open_zarr(full_run.archive)
+    x0, y0, x1, y1 = products.painting_extent(ds)
+    inside = (ds.x.values[None, :] >= x0 - 1e-9) & (ds.x.values[None, :] <= x1 + 1e-9) \
+        & (ds.y.values[:, None] >= y0 - 1e-9) & (ds.y.values[:, None] <= y1 + 1e-9)
+    assert errors.shape == inside.shape and not np.isfinite(errors[~inside]).any()
+    assert 0.5 < np.isfinite(errors[inside]).mean() <= 1  # selection keeps most observations
+    assert 0.5 < np.nanmedian(errors) / np.mean([s.median_relative_error for s in scores]) < 2
     assert [s.lamp for s in scores] == ["white", "blue"]
     for score in scores:
         assert score.observations > 30_000

@@ -231,7 +231,7 @@ def test_the_report_shows_the_scanner_rows_and_the_held_out_check(full_run, tmp_
     shutil.copytree(full_run.archive, archive)
     archive_io.update_attrs(archive, scanset_path=str(scanset))
     (tmp_path / "held").mkdir()
-    scores = compare(full_run.archive, full_run.archive, 90.0)
+    scores = compare(full_run.archive, full_run.archive, 90.0, error_map=tmp_path / "held" / "relative_error.zarr")
     (tmp_path / "held" / "holdout.json").write_text(json.dumps([asdict(s) for s in scores]))
 
     text = write_report(archive, tmp_path / "r.html", truth=full_run.scanset / "truth.zarr",
@@ -239,7 +239,7 @@ def test_the_report_shows_the_scanner_rows_and_the_held_out_check(full_run, tmp_
     rows = system_rows(scanset)
     assert f"resolution: MTF50 (cycles/px, slanted edge)</td><td>{rows['mtf50_cy_px']:.4g}</td>" in text
     assert f"mean corner shift (px)</td><td>{rows['distortion_mean_px']:.4g}</td><td>0</td>" in text
-    assert "<td>4905</td>" in text and len(re.findall(r"<figcaption>", text)) == 8
+    assert "<td>4905</td>" in text and len(re.findall(r"<figcaption>", text)) == 9
     for score in scores:
         assert f"<td>90</td><td>{score.lamp}</td><td>{100 * score.median_relative_error:.1f}</td>" in text
     with pytest.raises(ArchiveError, match="no holdout.json"):

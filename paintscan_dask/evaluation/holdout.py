@@ -26,6 +26,7 @@ import dask.array as da
 import numpy as np
 import xarray as xr
 import yaml
+import zarr
 
 from paintscan_dask import products
 from paintscan_dask.errors import PaintscanError
@@ -35,6 +36,7 @@ from paintscan_dask.kernels.shading import shading_factors
 ERROR_BINS = np.concatenate([[0.0], np.geomspace(1e-4, 10.0, 501)])
 """Bin edges of the relative-error histograms; the medians read from them are good to 2.3 % of their
 value (the bins' ratio, 10^(5/500))."""
+ERROR_MAP = "relative_error.zarr"
 MIN_SIGNAL = 0.01
 """Observations below this white-normalised value (1 % of the white paper) are left out: their relative
 error is the noise floor's, not the model's."""
@@ -101,6 +103,16 @@ def _histograms(predicted, observed, keep) -> np.ndarray:
     return out
 
 
+def relative_error_map(predicted, observed, keep) -> np.ndarray:
+    """Kernel: (y, x) mean |relative error| over the lamps and channels of the compared observations;
+    NaN where none is compared."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        relative = np.abs(predicted - observed) / observed
+    use = keep[:, None] & np.isfinite(relative) & (observed >= MIN_SIGNAL)
+    with np.errstate(invalid="ignore"):
+        return (np.where(use, relative, 0.0).sum(axis=(0, 1)) / use.sum(axis=(0, 1))).astype(np.float32)
+
+
 def _quantile(counts, q: float) -> float:
     cdf = np.cumsum(counts)
     if cdf[-1] == 0:
@@ -120,8 +132,12 @@ def _signed_median(over, under) -> float:
     return _quantile(over, (half - under.sum()) / over.sum())
 
 
-def compare(full_archive, holdout_archive, direction: float) -> list[HoldoutScore]:
-    """Scores per lamp of the held-out direction's prediction against its scan (module docstring)."""
+def compare(full_archive, holdout_archive, direction: float, *, error_map=None) -> list[HoldoutScore]:
+    """Scores per lamp of the held-out direction's prediction against its scan (module docstring).
+
+    ``error_map``, a path, gets a Zarr array (y, x) float32 on the painting frame: per pixel the mean
+    |relative error| over the lamps and channels compared (``relative_error_map``), NaN elsewhere.
+    """
     from paintscan_dask.stages.observations import observations
 
     full = xr.open_zarr(full_archive)
@@ -140,12 +156,27 @@ def compare(full_archive, holdout_archive, direction: float) -> list[HoldoutScor
     normal = held.normal.data[:, ys, xs].rechunk(((3,),) + chunks)
     light, incidence, H = obs.light[j], obs.incidence_deg, obs.H
 
-    def block(observed, keep, reflectance, normal):
+    target = None
+    if error_map is not None:
+        # the painting frame's chunks: each block of the crop lies inside one, so no chunk has two writers
+        target = str(error_map)
+        zarr.create_array(target, shape=(full.sizes["y"], full.sizes["x"]), chunks=obs.valid.chunksize[-2:],
+                          dtype=np.float32, fill_value=np.nan, overwrite=True, dimension_names=("y", "x"),
+                          attributes={"long_name": f"mean |relative error| of direction {direction:g} predicted "
+                                                   "without it", "units": "1", "pixel_pitch_mm": obs.pitch_mm})
+    starts = [np.cumsum((s.start,) + c[:-1]) for s, c in zip((ys, xs), chunks)]
+
+    def block(observed, keep, reflectance, normal, r0, c0):
         predicted = predicted_observations(reflectance, normal, H, light, incidence)
-        return _histograms(predicted, np.asarray(observed, np.float64), keep)
+        observed, keep = np.asarray(observed, np.float64), np.asarray(keep)
+        if target is not None:
+            errors = relative_error_map(predicted, observed, keep)
+            zarr.open_array(target, mode="r+")[r0:r0 + errors.shape[0], c0:c0 + errors.shape[1]] = errors
+        return _histograms(predicted, observed, keep)
 
     tasks = [dask.delayed(block)(observed.blocks[0, 0, bi, bj], keep.blocks[0, bi, bj],
-                                 reflectance.blocks[0, bi, bj], normal.blocks[0, bi, bj])
+                                 reflectance.blocks[0, bi, bj], normal.blocks[0, bi, bj],
+                                 int(starts[0][bi]), int(starts[1][bj]))
              for bi in range(len(chunks[0])) for bj in range(len(chunks[1]))]
     counts = sum(dask.compute(*tasks))
     return [HoldoutScore(direction=float(direction), lamp=str(lamp),
@@ -158,13 +189,14 @@ def compare(full_archive, holdout_archive, direction: float) -> list[HoldoutScor
 
 def run_holdout(scanset_path, full_archive, direction: float, out, *, progress=None) -> list[HoldoutScore]:
     """Hold ``direction`` out of the scan set, run the default workflow on the rest into ``out/archive.zarr``
-    (resumed if there), compare with ``full_archive`` and write ``out/holdout.json``."""
+    (resumed if there), compare with ``full_archive`` and write ``out/holdout.json`` and the per-pixel
+    error map ``out/relative_error.zarr``."""
     from paintscan_dask.pipeline import run
 
     out = Path(out)
     scanset = holdout_scanset(scanset_path, direction, out / "scanset")
     archive = run(scanset, out / "archive.zarr", progress=progress)
     with dask.config.set(scheduler="threads"):
-        scores = compare(full_archive, archive, direction)
+        scores = compare(full_archive, archive, direction, error_map=out / ERROR_MAP)
     (out / "holdout.json").write_text(json.dumps([asdict(s) for s in scores], indent=1))
     return scores

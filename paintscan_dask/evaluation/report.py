@@ -32,6 +32,8 @@ PAPER_TABLE1 = {  # the seed paper's Table 1, scanner column (Tominaga et al., T
     "reflectance_rmse": 0.0275, "normal_mean_deg": 9.77, "normal_max_deg": 86.55, "normal_min_deg": 0.0017,
     "height_mean_um": 14.33, "height_max_um": 164.6,
 }
+HOLDOUT_PERCENTILE = 99.0
+"""The held-out error map's colour limit: this percentile of the previewed errors."""
 CLOSE_UP_PX = 384
 """Side (px) of the full-resolution close-up render, the paper's Fig. 12; shown for paintings at least
 twice as large."""
@@ -192,12 +194,30 @@ def _renders(ds, grid) -> str:
     return "<h2>Relit (Figs. 11-12)</h2><div class='side'>" + "".join(figures) + "</div>"
 
 
-def _holdout(path) -> str:
-    """The held-out-direction check's scores (``paintscan holdout``, ``evaluation/holdout.py``)."""
+def _holdout(path, grid) -> str:
+    """The held-out-direction check's scores and error map (``paintscan holdout``, ``evaluation/holdout.py``)."""
+    import dask.array as da
+
+    from paintscan_dask.evaluation.holdout import ERROR_MAP
+    from paintscan_dask.evaluation.map_figure import colour_bar, figure, show_map
+
     scores_file = Path(path) / "holdout.json"
     if not scores_file.is_file():
         raise ArchiveError(f"{path}: no holdout.json here; give the output folder of `paintscan holdout`")
     scores = json.loads(scores_file.read_text())
+    error_figure = ""
+    if (Path(path) / ERROR_MAP).is_dir():
+        errors = 100 * grid.mean(xr.DataArray(da.from_zarr(str(Path(path) / ERROR_MAP)), dims=("y", "x")))
+        left, right, bottom, top = grid.extent_mm
+        fig = figure(6.5, 5.6 * (bottom - top) / (right - left) + 0.5)
+        ax = fig.add_subplot()
+        limit = float(np.nanpercentile(errors, HOLDOUT_PERCENTILE)) if np.isfinite(errors).any() else 1.0
+        colour_bar(fig, show_map(ax, errors, grid.extent_mm, cmap="magma", vmin=0, vmax=limit), ax,
+                   "mean |relative error| (%)")
+        error_figure = _figure(fig, f"Per pixel, the mean |relative error| of the predicted scans over the lamps "
+                                    f"and bands compared (%); colour limit the {HOLDOUT_PERCENTILE:g}th percentile, "
+                                    f"{limit:.1f} %. White: nothing compared (shadows, highlights, beyond the extent).",
+                               "held-out error map")
     return ("<h2>A scan predicted without it (held-out direction)</h2><p>The scan set was run again without "
             "one direction; from that run's reflectance and normals the instrument model predicted what the "
             "held-out direction recorded, <i>(H<sub>i</sub> &middot; s) (n &middot; l) / cos i</i>, compared here "
@@ -208,7 +228,7 @@ def _holdout(path) -> str:
                       "median signed error (%)", "observations"],
                      [[f"{s['direction']:g}", s["lamp"], f"{100 * s['median_relative_error']:.1f}",
                        f"{100 * s['p90_relative_error']:.1f}", f"{100 * s['median_signed_error']:+.1f}",
-                       s["observations"]] for s in scores]))
+                       s["observations"]] for s in scores]) + error_figure)
 
 
 def _table1(ds, truth, system_rows) -> str:
@@ -370,7 +390,7 @@ def write_report(archive, output, *, truth=None, holdout=None) -> Path:
     if "height" in ds and "reflectance" in ds:
         sections.append(_renders(ds, grid))
     if holdout is not None:
-        sections.append(_holdout(holdout))
+        sections.append(_holdout(holdout, grid))
     page = (f"<!doctype html><html lang='en'><head><meta charset='utf-8'>"
             f"<meta name='viewport' content='width=device-width, initial-scale=1'>"
             f"<title>{html.escape(title)}</title><style>{STYLE}</style></head><body>"
