@@ -109,21 +109,26 @@ class PaintscanAccessor:
         length = float(np.hypot(x1 - x0, y1 - y0))
         distance = np.linspace(0.0, length, max(int(round(length / step)), 1) + 1)
         t = distance / length if length else np.zeros_like(distance)
-        c = np.clip((x0 + t * (x1 - x0)) / self.pitch_mm, 0, height.sizes["x"] - 1)
-        r = np.clip((y0 + t * (y1 - y0)) / self.pitch_mm, 0, height.sizes["y"] - 1)
-        c0 = np.minimum(np.floor(c).astype(int), height.sizes["x"] - 2)
-        r0 = np.minimum(np.floor(r).astype(int), height.sizes["y"] - 2)
-        fc, fr = c - c0, r - r0
-        rows = np.stack([r0, r0, r0 + 1, r0 + 1])
-        cols = np.stack([c0, c0 + 1, c0, c0 + 1])
-        corners = height.data.vindex[rows.ravel(), cols.ravel()].compute().reshape(4, -1)
-        weights = np.stack([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc])
-        values = (weights * corners).sum(axis=0)
+        values = self._bilinear(height, x0 + t * (x1 - x0), y0 + t * (y1 - y0))
         return xr.DataArray(values.astype(np.float32), dims="distance", name="height",
                             coords={"distance": ("distance", distance, {"units": "mm"}),
                                     "x": ("distance", x0 + t * (x1 - x0), {"units": "mm"}),
                                     "y": ("distance", y0 + t * (y1 - y0), {"units": "mm"})},
                             attrs=dict(height.attrs))
+
+    def _bilinear(self, data: xr.DataArray, x_mm, y_mm) -> np.ndarray:
+        """``data`` (y, x) at points in mm, bilinear between the four nearest pixels, in one read of the
+        chunks they touch."""
+        c = np.clip(np.asarray(x_mm, dtype=np.float64) / self.pitch_mm, 0, data.sizes["x"] - 1)
+        r = np.clip(np.asarray(y_mm, dtype=np.float64) / self.pitch_mm, 0, data.sizes["y"] - 1)
+        c0 = np.minimum(np.floor(c).astype(int), data.sizes["x"] - 2)
+        r0 = np.minimum(np.floor(r).astype(int), data.sizes["y"] - 2)
+        fc, fr = c - c0, r - r0
+        rows = np.stack([r0, r0, r0 + 1, r0 + 1])
+        cols = np.stack([c0, c0 + 1, c0, c0 + 1])
+        corners = data.data.vindex[rows.ravel(), cols.ravel()].compute().reshape(4, -1)
+        weights = np.stack([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc])
+        return (weights * corners).sum(axis=0)
 
     def points(self, kind: str = "spectro", radius_mm: float | None = None) -> xr.Dataset:
         """The measurement points as a small Dataset with a ``point`` coordinate (1, 2, ...).
@@ -152,8 +157,7 @@ class PaintscanAccessor:
             measured = ds.laser_height
             data = {"measured": ("point", measured.values, measured.attrs)}
             if "height" in ds:
-                estimated = [float(self.height_profile((xi, yi), (xi, yi))[0]) for xi, yi in zip(x, y)]
-                data["estimated"] = ("point", np.asarray(estimated), dict(ds.height.attrs))
+                data["estimated"] = ("point", self._bilinear(ds.height, x, y), dict(ds.height.attrs))
         return xr.Dataset(data, coords=coords, attrs={"kind": kind})
 
     def _source(self) -> str:
