@@ -13,7 +13,8 @@ from paintscan_dask.model.conventions import UM_PER_MM, normals_from_gradients, 
 from paintscan_dask.evaluation.metrics import height_error_um
 from paintscan_dask.kernels.integration import (block_mean, dct_poisson, gradients_from_normals, residual_scale_um,
                                                 robust_poisson)
-from paintscan_dask.kernels.laser_fusion import fit_relief_gain, laser_cutoff_mm
+from paintscan_dask.kernels.laser_fusion import (fit_relief_gain, gaussian_filter_fft, laser_cutoff_mm,
+                                                 least_squares_plane)
 from paintscan_dask.stages.height import height_dask, height_global
 
 from reliefs import synthetic_relief
@@ -355,3 +356,25 @@ def test_tiles_without_overlap_are_the_pinned_windows_of_their_blocks():
             cells = np.s_[r0 // 2:-(-min(r0 + 64, 200) // 2), c0 // 2:-(-min(c0 + 50, 179) // 2)]
             expected = pinned_window(p[block], q[block], target[cells], pitch_mm=PITCH, coarse_factor=2)
             np.testing.assert_allclose(got[block], expected, atol=1e-3)
+
+
+@pytest.mark.parametrize("shape, sigma", [((97, 131), 0.6), ((97, 131), 6.4), ((13, 7), 5.0), ((13, 7), 30.0)])
+def test_fft_gaussian_is_scipys_direct_gaussian_with_reflected_edges(shape, sigma):
+    """Kernels narrower and wider than the grid (30 px: reflected several times), ragged shapes."""
+    field = np.random.default_rng(11).normal(size=shape) + np.arange(shape[1]) * 0.3
+    expected = ndimage.gaussian_filter(field, sigma, mode="reflect", truncate=4.0)
+    got = gaussian_filter_fft(field, sigma)
+    assert np.abs(got - field).max() > 0.1  # it filtered
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12 * np.abs(field).max())
+
+
+def test_separable_plane_is_the_least_squares_plane_of_every_cell():
+    rows, cols = 37, 52
+    yy, xx = np.meshgrid(np.linspace(-1, 1, rows), np.linspace(-1, 1, cols), indexing="ij")
+    field = 3.0 - 2.0 * xx + 0.5 * yy + np.random.default_rng(12).normal(size=(rows, cols))
+    design = np.column_stack([np.ones(field.size), xx.ravel(), yy.ravel()])
+    expected = (design @ np.linalg.lstsq(design, field.ravel(), rcond=None)[0]).reshape(field.shape)
+    np.testing.assert_allclose(least_squares_plane(field), expected, rtol=0, atol=1e-12)
+    one_row = field[:1]  # x and the constant only: y is the same everywhere
+    np.testing.assert_allclose(least_squares_plane(one_row), np.polyval(np.polyfit(xx[0], one_row[0], 1), xx[0])[None],
+                               rtol=0, atol=1e-12)
