@@ -13,8 +13,8 @@ from paintscan_dask.model.conventions import UM_PER_MM, normals_from_gradients, 
 from paintscan_dask.evaluation.metrics import height_error_um
 from paintscan_dask.kernels.integration import (block_mean, dct_poisson, gradients_from_normals, residual_scale_um,
                                                 robust_poisson)
-from paintscan_dask.kernels.laser_fusion import (fit_relief_gain, gaussian_filter_fft, laser_cutoff_mm,
-                                                 least_squares_plane)
+from paintscan_dask.kernels.laser_fusion import (_gaussian_filter_fft, _least_squares_plane, fit_relief_gain,
+                                                 laser_cutoff_mm)
 from paintscan_dask.stages.height import height_dask, height_global
 
 from reliefs import synthetic_relief
@@ -363,7 +363,7 @@ def test_fft_gaussian_is_scipys_direct_gaussian_with_reflected_edges(shape, sigm
     """Kernels narrower and wider than the grid (30 px: reflected several times), ragged shapes."""
     field = np.random.default_rng(11).normal(size=shape) + np.arange(shape[1]) * 0.3
     expected = ndimage.gaussian_filter(field, sigma, mode="reflect", truncate=4.0)
-    got = gaussian_filter_fft(field, sigma)
+    got = _gaussian_filter_fft(field, sigma)
     assert np.abs(got - field).max() > 0.1  # it filtered
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12 * np.abs(field).max())
 
@@ -374,7 +374,7 @@ def test_separable_plane_is_the_least_squares_plane_of_every_cell():
     field = 3.0 - 2.0 * xx + 0.5 * yy + np.random.default_rng(12).normal(size=(rows, cols))
     design = np.column_stack([np.ones(field.size), xx.ravel(), yy.ravel()])
     expected = (design @ np.linalg.lstsq(design, field.ravel(), rcond=None)[0]).reshape(field.shape)
-    np.testing.assert_allclose(least_squares_plane(field), expected, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(_least_squares_plane(field), expected, rtol=0, atol=1e-12)
     one_row = field[:1]  # x and the constant only: y is the same everywhere
-    np.testing.assert_allclose(least_squares_plane(one_row), np.polyval(np.polyfit(xx[0], one_row[0], 1), xx[0])[None],
+    np.testing.assert_allclose(_least_squares_plane(one_row), np.polyval(np.polyfit(xx[0], one_row[0], 1), xx[0])[None],
                                rtol=0, atol=1e-12)

@@ -106,21 +106,21 @@ def gaussian_lowpass(field, sigma_px: float) -> np.ndarray:
     """Gaussian low-pass that keeps a plane exactly: the LS plane is taken out, the rest filtered
     (reflecting at the edges) and the plane put back, so edges do not bend a tilt.
 
-    The plane is fitted on coordinates -1..1 along each axis (``least_squares_plane``), the rest
-    filtered by ``gaussian_filter_fft``; memory: a few copies of the field, the coarse grid at most
+    The plane is fitted on coordinates -1..1 along each axis (``_least_squares_plane``), the rest
+    filtered by ``_gaussian_filter_fft``; memory: a few copies of the field, the coarse grid at most
     2048 px a side (``stages.height``).
     """
     field = np.asarray(field, dtype=np.float64)
-    plane = least_squares_plane(field)
-    return plane + gaussian_filter_fft(field - plane, sigma_px)
+    plane = _least_squares_plane(field)
+    return plane + _gaussian_filter_fft(field - plane, sigma_px)
 
 
-def least_squares_plane(field) -> np.ndarray:
+def _least_squares_plane(field) -> np.ndarray:
     """The least-squares plane ``c0 + c1 x + c2 y`` of a (rows, cols) field, x and y from -1 to 1.
 
     Solved from the 3 x 3 normal equations, whose sums separate over the rows and columns (the
     design matrix of every cell is never built): the plane of ``np.linalg.lstsq`` on that matrix to
-    rounding, in 0.02 instead of 0.5 CPU-s on a 2048 x 2048 grid.
+    rounding, in 0.02 instead of 0.3 CPU-s on a 2048 x 2048 grid.
     """
     field = np.asarray(field, dtype=np.float64)
     rows, cols = field.shape
@@ -134,16 +134,17 @@ def least_squares_plane(field) -> np.ndarray:
     return c0 + c1 * xs[None, :] + c2 * ys[:, None]
 
 
-def gaussian_filter_fft(field, sigma_px: float, *, truncate: float = 4.0) -> np.ndarray:
-    """``scipy.ndimage.gaussian_filter(field, sigma_px, mode="reflect", truncate=truncate)`` by FFT.
+def _gaussian_filter_fft(field, sigma_px: float) -> np.ndarray:
+    """``scipy.ndimage.gaussian_filter(field, sigma_px, mode="reflect", truncate=4.0)`` by FFT.
 
-    The same separable kernel (``exp(-x^2 / 2 sigma^2)`` on ``|x| <= int(truncate sigma + 0.5)``,
+    The same separable kernel (``exp(-x^2 / 2 sigma^2)`` on ``|x| <= int(4 sigma + 0.5)``,
     normalised) and the same reflected edges (``np.pad`` mode "symmetric"), applied along each axis
     as a product of real FFTs: equal to scipy's direct sums to rounding, and its cost does not grow
-    with the kernel (0.2 against 3.1 CPU-s for sigma 72 px on a 2048 x 2048 grid).
+    with the kernel (0.4 against 2.1 CPU-s for sigma 72 px on a 2048 x 2048 grid, 0.16 against 0.19 s
+    for sigma 6 px).
     """
     out = np.asarray(field, dtype=np.float64)
-    radius = int(truncate * float(sigma_px) + 0.5)
+    radius = int(4.0 * float(sigma_px) + 0.5)
     if radius < 1:
         return out.copy()
     taps = np.arange(-radius, radius + 1)
