@@ -2,6 +2,7 @@
 
     python benchmarks/height_fixed_cost.py ARCHIVE [ARCHIVE ...] [--checkouts OLD NEW] [--repeats 2]
     python benchmarks/height_fixed_cost.py --coarse-grid 4096 8192 [--checkouts OLD NEW] [--repeats 2]
+    python benchmarks/height_fixed_cost.py --mirrored ARCHIVE [--checkouts OLD NEW] [--repeats 2]
 
 For every finished archive (paintings of different sizes), the stage ``height`` alone is run on a
 fresh copy of it in a new process, the way ``paintscan run --from height`` runs it: the process has
@@ -15,6 +16,11 @@ seconds against the painting's Mpx: its intercept is the fixed part, its slope t
 default coarse grid (``default_coarse_factor``: at most 2048 cells a side, so the same grid from
 4096 px up), with 21 laser points spread over the painting like the simulator's and random slopes:
 the part of the stage that is bounded by the coarse grid rather than fixed or growing.
+
+``--mirrored ARCHIVE`` runs the stage's dask layer (``height_dask``, then the blocks stored into a
+temporary Zarr array, as the stage stores them) on a painting twice the archive's side: its normals
+mirrored across its right and bottom edges and its laser points spread over the whole
+(``mirrored_inputs``), so that a 4096 px painting is measured from a finished 2048 px archive.
 
 ``--checkouts OLD NEW`` runs every measurement once per source tree (``PYTHONPATH``), alternating,
 ``--repeats`` times after a first round that is not counted (it fills the trees' numba caches, and
@@ -76,6 +82,47 @@ def measure_stage(archive: str) -> dict:
     return {"mpx": shape[0] * shape[1] / 1e6, "wall": wall, "cpu": cpu, "fusion_wall": fusion[0], "fusion_cpu": fusion[1]}
 
 
+def mirrored_inputs(archive: str):
+    """Normals (3, 2 rows, 2 cols) as a dask array, mirrored across the archive's right and bottom edges
+    (a mirrored surface's normal flips its x or y part), its laser points spread over the whole (positions
+    doubled, heights kept: as many points as the simulator's at any size, for the timing only), and the pitch."""
+    import dask.array as da
+    import zarr
+
+    group = zarr.open_group(archive, mode="r", use_consolidated=False)
+    normal = da.from_zarr(group["normal"])
+    pitch = float(group.attrs["pixel_pitch_mm"])
+    flip = np.array([-1.0, 1.0, 1.0])[:, None, None]
+    top = da.concatenate([normal, normal[:, :, ::-1] * flip], axis=2)
+    whole = da.concatenate([top, top[:, ::-1, :] * flip[[1, 0, 2]]], axis=1).rechunk(normal.chunksize)
+    laser = np.column_stack([group[k][...] for k in ("laser_x", "laser_y", "laser_height")])
+    spread = laser * [2, 2, 1] + [pitch / 2, pitch / 2, 0]  # pixel c -> 2 c + 1/2: over the whole painting
+    return whole, spread, pitch
+
+
+def measure_mirrored(archive: str) -> dict:
+    """Wall and CPU seconds of ``height_dask`` and storing its blocks on the archive mirrored to twice its side."""
+    import dask
+    import zarr
+
+    import paintscan_dask.pipeline  # noqa: F401
+    from paintscan_dask.stages import height
+
+    parts = {}
+    _timed(height, "coarse_target", parts)
+    normal, laser, pitch = mirrored_inputs(archive)
+    with tempfile.TemporaryDirectory(prefix="height-mirrored-") as scratch, dask.config.set(scheduler="threads"):
+        wall, cpu = time.perf_counter(), _cpu()
+        result = height.height_dask(normal, pitch_mm=pitch, laser=laser)
+        sink = zarr.create_array(os.path.join(scratch, "height.zarr"), shape=result.shape,
+                                 chunks=tuple(c[0] for c in result.chunks), dtype=result.dtype)
+        result.store(sink, lock=False)
+        wall, cpu = time.perf_counter() - wall, _cpu() - cpu
+    fusion = parts.get("coarse_target", (0.0, 0.0))
+    return {"mpx": normal.shape[1] * normal.shape[2] / 1e6, "wall": wall, "cpu": cpu,
+            "fusion_wall": fusion[0], "fusion_cpu": fusion[1]}
+
+
 def measure_coarse_grid(size: int, seed: int = 0) -> dict:
     """Wall and CPU seconds of ``coarse_target`` for a ``size`` px painting at 600 dpi on its default coarse grid."""
     from paintscan_dask.kernels.integration import bilinear_at, dct_poisson
@@ -119,10 +166,13 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("archives", nargs="*")
     ap.add_argument("--coarse-grid", nargs="+", type=int, metavar="N", help="time coarse_target alone for N px paintings")
+    ap.add_argument("--mirrored", nargs="+", default=(), metavar="ARCHIVE",
+                    help="run the stage on the archive mirrored to twice its side")
     ap.add_argument("--checkouts", nargs=2, metavar=("OLD", "NEW"), help="two source trees to compare")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--measure", help=argparse.SUPPRESS)
     ap.add_argument("--measure-coarse", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--measure-mirrored", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.measure:
         print(json.dumps(measure_stage(args.measure)))
@@ -130,11 +180,15 @@ def main(argv=None) -> None:
     if args.measure_coarse:
         print(json.dumps(measure_coarse_grid(args.measure_coarse)))
         return
+    if args.measure_mirrored:
+        print(json.dumps(measure_mirrored(args.measure_mirrored)))
+        return
     trees = args.checkouts or [None]
     names = [os.path.basename(t.rstrip("/")) for t in args.checkouts] if args.checkouts else ["this tree"]
-    cases = [("coarse", n) for n in args.coarse_grid or ()] + [("stage", a) for a in args.archives]
+    cases = ([("coarse", n) for n in args.coarse_grid or ()] + [("mirrored", a) for a in args.mirrored]
+             + [("stage", a) for a in args.archives])
     if not cases:
-        ap.error("give archives or --coarse-grid")
+        ap.error("give archives, --mirrored or --coarse-grid")
     runs = {(case, tree): [] for case in cases for tree in trees}
     with tempfile.TemporaryDirectory(prefix="height-fixed-") as scratch:
         for repeat in range(args.repeats + 1):  # the first round warms each tree's numba cache, not counted
@@ -143,6 +197,8 @@ def main(argv=None) -> None:
                     kind, what = case
                     if kind == "coarse":
                         got = _in_process(tree, ["--measure-coarse", str(what)])
+                    elif kind == "mirrored":
+                        got = _in_process(tree, ["--measure-mirrored", what])
                     else:
                         copy = os.path.join(scratch, "archive.zarr")
                         shutil.rmtree(copy, ignore_errors=True)
@@ -160,15 +216,17 @@ def main(argv=None) -> None:
         for tree in trees:
             got = runs[case, tree]
             med = {k: statistics.median([r[k] for r in got]) for k in got[0] if k in keys}
+            if kind == "coarse":
+                cells.append(f"wall {med['wall']:.2f} cpu {med['cpu']:.2f}")
+                continue
+            cells.append(" ".join(f"{k} {med[k]:.2f}" for k in keys))
             if kind == "stage":
                 for k in ("wall", "cpu"):
                     fits[tree][k].append(med[k])
                 fits[tree]["mpx"].append(got[0]["mpx"])
-                cells.append(" ".join(f"{k} {med[k]:.2f}" for k in keys))
-            else:
-                cells.append(f"wall {med['wall']:.2f} cpu {med['cpu']:.2f}")
-        label = (f"coarse_target, {what} px painting ({runs[case, trees[0]][0]['cells']} cells a side)"
-                 if kind == "coarse" else f"{os.path.basename(what.rstrip('/'))} ({runs[case, trees[0]][0]['mpx']:.2f} Mpx)")
+        first = runs[case, trees[0]][0]
+        label = (f"coarse_target, {what} px painting ({first['cells']} cells a side)" if kind == "coarse" else
+                 f"{os.path.basename(what.rstrip('/'))}{', mirrored' if kind == 'mirrored' else ''} ({first['mpx']:.2f} Mpx)")
         print(f"{label}: " + " | ".join(cells))
     for tree, name in zip(trees, names):
         if len(set(fits[tree]["mpx"])) >= 2:
