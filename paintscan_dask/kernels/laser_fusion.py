@@ -107,8 +107,8 @@ def gaussian_lowpass(field, sigma_px: float) -> np.ndarray:
     (reflecting at the edges) and the plane put back, so edges do not bend a tilt.
 
     The plane is fitted on coordinates -1..1 along each axis (``_least_squares_plane``), the rest
-    filtered by ``_gaussian_filter_fft``; memory: a few copies of the field, the coarse grid at most
-    2048 px a side (``stages.height``).
+    filtered by ``_gaussian_filter_fft``; memory: a few copies of the field (in the stage the coarse
+    grid, at most 2048 cells a side: ``stages.height``).
     """
     field = np.asarray(field, dtype=np.float64)
     plane = _least_squares_plane(field)
