@@ -218,6 +218,9 @@ def warp_block(raw, white, signal, affine, rows, cols, scan_shape, *, kernel=DEF
         Reference pixel (c, r, 1) -> scan pixel (c, r) of this direction.
     rows, cols : slice
         The block in the painting frame (reference pixels).
+    kernel : {"linear", "cubic", "quintic"}
+        ``"linear"`` runs the one compiled pass ``bilinear_warp``; the splines the separate steps of
+        ``warp_steps`` (its reference).
 
     Returns
     -------
@@ -226,22 +229,160 @@ def warp_block(raw, white, signal, affine, rows, cols, scan_shape, *, kernel=DEF
     """
     shape = (rows.stop - rows.start, cols.stop - cols.start)
     n_lamp = len(signal)
-    rho = np.full((n_lamp, 3) + shape, np.nan, np.float32)
-    saturated = np.zeros((n_lamp,) + shape, bool)
     window = source_window(affine, rows, cols, scan_shape, SUPPORT_PX[kernel] + 1)
     if window is None:
-        return rho, saturated
+        return np.full((n_lamp, 3) + shape, np.nan, np.float32), np.zeros((n_lamp,) + shape, bool)
     r0, r1, c0, c1 = window
-    counts = raw(r0, r1, c0, c1)
+    counts, white_counts = raw(r0, r1, c0, c1), white(r0, r1, c0, c1)
     matrix = np.array(affine, dtype=np.float64)
     matrix[:, 2] += matrix[:, :2] @ [cols.start, rows.start] - [c0, r0]
-    values = resample(white_normalise(counts, white(r0, r1, c0, c1), signal), matrix, shape, kernel=kernel)
-    full = (counts >= FULL_SCALE).any(axis=1).astype(np.float32)
+    if kernel != "linear":
+        return warp_steps(counts, white_counts, signal, matrix, affine, rows, cols, scan_shape, kernel=kernel)
+    return bilinear_warp(counts, white_counts, signal, matrix, affine, rows, cols, scan_shape)
+
+
+def warp_steps(counts, white, signal, matrix, affine, rows, cols, scan_shape, *, kernel=DEFAULT_KERNEL):
+    """``warp_block`` on its scan window in separate steps: ``white_normalise``, ``resample`` of the values
+    and of the full-scale mask, ``coverage``. The path of the splines and the reference of ``bilinear_warp``.
+
+    ``counts``, ``white`` (L, 3, h, w): the window of the scan and of the white paper; ``matrix`` (2, 3):
+    block pixel -> window pixel; the other parameters are ``warp_block``'s.
+    """
+    shape = (rows.stop - rows.start, cols.stop - cols.start)
+    values = resample(white_normalise(counts, white, signal), matrix, shape, kernel=kernel)
+    full = (np.asarray(counts) >= FULL_SCALE).any(axis=1).astype(np.float32)
     touched = resample(full, matrix, shape, kernel="linear") > SATURATED_WEIGHT
     inside = coverage(affine, rows, cols, scan_shape)
-    rho[:] = np.where(inside, values, np.nan)
-    saturated[:] = touched & inside
+    return np.where(inside, values, np.float32(np.nan)), touched & inside
+
+
+def bilinear_warp(counts, white, signal, matrix, affine, rows, cols, scan_shape):
+    """``warp_steps`` with the linear kernel in one compiled pass, bit for bit (``tests/test_warp.py``).
+
+    The block is done in tiles of ``WARP_TILE`` px. For each, the window pixels its bilinear
+    footprint touches are white-normalised into one pixel-interleaved float32 buffer (the 3 L values,
+    NaN read as 0 as ``resample`` reads them, and L full-scale flags); each output pixel then
+    interpolates all 4 L planes with one position and one set of weights, from two runs of
+    contiguous memory, with ``bilinear_planes``'s arithmetic and ``coverage``'s test. No
+    intermediate array of the block's size is made (``warp_steps`` makes six).
+
+    Parameters are ``warp_steps``'s; ``counts`` and ``white`` are integer counts (uint16).
+    Memory: the outputs and one buffer of at most (1.42 ``WARP_TILE`` + 6)^2 x 4 L float32.
+    """
+    n_lamp = len(signal)
+    shape = (rows.stop - rows.start, cols.stop - cols.start)
+    rho = np.empty((n_lamp, 3) + shape, np.float32)
+    saturated = np.empty((n_lamp,) + shape, bool)
+    _warp_tiles(np.asarray(counts), np.asarray(white), np.asarray(signal, np.float32), np.asarray(matrix, np.float64),
+                np.asarray(affine, np.float64), rows.start, cols.start, float(scan_shape[0] - 1),
+                float(scan_shape[1] - 1), FULL_SCALE, SATURATED_WEIGHT, WARP_TILE, rho, saturated)
     return rho, saturated
+
+
+WARP_TILE = 512
+"""Side (px) of ``bilinear_warp``'s output tiles, which bounds its buffer (17 MB for a 45-degree tile of 2
+lamps). Measured side by side on the windows of the central 512 px block of a 1024 px archive
+(8 directions, reads excluded), CPU seconds, min / median of 12: tiles of 64 px 0.215 / 0.302, 128 px
+0.132 / 0.330, the whole block 0.114 / 0.264, ``warp_steps`` 0.200 / 0.418."""
+
+
+@numba.njit(nogil=True, cache=True)
+def _warp_tiles(counts, white, signal, matrix, affine, r0, c0, y_last, x_last, full_scale, saturated_weight, tile,
+                rho, saturated):
+    n_lamp, n_channel, h, w = counts.shape
+    rows, cols = rho.shape[2], rho.shape[3]
+    box_rows = int((abs(matrix[1, 0]) + abs(matrix[1, 1])) * tile) + 6
+    box_cols = int((abs(matrix[0, 0]) + abs(matrix[0, 1])) * tile) + 6
+    buffer = np.empty((min(box_rows, h), min(box_cols, w), n_lamp * (n_channel + 1)), np.float32)
+    for tr in range(0, rows, tile):
+        for tc in range(0, cols, tile):
+            tr1, tc1 = min(tr + tile, rows), min(tc + tile, cols)
+            y_low, y_high, x_low, x_high = np.inf, -np.inf, np.inf, -np.inf
+            for r in (tr, tr1 - 1):
+                for c in (tc, tc1 - 1):
+                    y = matrix[1, 0] * c + matrix[1, 1] * r + matrix[1, 2]
+                    x = matrix[0, 0] * c + matrix[0, 1] * r + matrix[0, 2]
+                    y_low, y_high = min(y_low, y), max(y_high, y)
+                    x_low, x_high = min(x_low, x), max(x_high, x)
+            i0 = min(max(int(np.floor(y_low)) - 1, 0), h - 1)
+            j0 = min(max(int(np.floor(x_low)) - 1, 0), w - 1)
+            i1 = min(max(int(np.ceil(y_high)) + 2, i0 + 1), h)
+            j1 = min(max(int(np.ceil(x_high)) + 2, j0 + 1), w)
+            _interleave(counts, white, signal, full_scale, i0, i1, j0, j1, buffer)
+            _bilinear_interleaved(buffer, i0, j0, h, w, matrix, affine, r0, c0, tr, tr1, tc, tc1, y_last, x_last,
+                                  saturated_weight, rho, saturated)
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")  # x / 0 is inf, not an exception
+def _interleave(counts, white, signal, full_scale, i0, i1, j0, j1, planes):
+    """planes[i - i0, j - j0] = (rho of lamp 0 channels 0-2, lamp 1, ..., full-scale flag of lamp 0, lamp 1, ...)
+    for window rows i0:i1, cols j0:j1 (each row normalised in a contiguous run, which vectorises, then spread)."""
+    n_lamp, n_channel = counts.shape[:2]
+    n = j1 - j0
+    run = np.empty(n, np.float32)
+    full = np.empty(n, np.float32)
+    for i in range(i0, i1):
+        out = planes[i - i0]
+        for k in range(n_lamp):
+            full[:] = 0.0
+            for ch in range(n_channel):
+                s = signal[k, ch]
+                raw, wh = counts[k, ch, i, j0:j1], white[k, ch, i, j0:j1]
+                for j in range(n):
+                    v = np.float32(raw[j]) / np.float32(wh[j]) * s
+                    run[j] = v if wh[j] > 0 else np.float32(0.0)
+                    full[j] = np.float32(1.0) if raw[j] >= full_scale else full[j]
+                p = k * n_channel + ch
+                for j in range(n):
+                    out[j, p] = run[j]
+            p = n_lamp * n_channel + k
+            for j in range(n):
+                out[j, p] = full[j]
+
+
+@numba.njit(nogil=True, cache=True)
+def _bilinear_interleaved(planes, i_origin, j_origin, h, w, matrix, affine, r0, c0, tr, tr1, tc, tc1, y_last, x_last,
+                          saturated_weight, rho, saturated):
+    """``bilinear_planes``'s arithmetic for the block's output rows tr:tr1, cols tc:tc1 from the pixel-interleaved
+    ``planes`` of window rows/cols from (i_origin, j_origin) of an (h, w) window; ``coverage``'s test."""
+    n = planes.shape[2]
+    n_lamp, n_channel = rho.shape[:2]
+    row = np.empty((tc1 - tc, n))
+    inside = np.empty(tc1 - tc, np.bool_)
+    for r in range(tr, tr1):
+        for c in range(tc, tc1):
+            ya = affine[1, 0] * (c0 + c) + affine[1, 1] * (r0 + r) + affine[1, 2]
+            xa = affine[0, 0] * (c0 + c) + affine[0, 1] * (r0 + r) + affine[0, 2]
+            inside[c - tc] = (xa >= 0.0) & (xa <= x_last) & (ya >= 0.0) & (ya <= y_last)
+            y = matrix[1, 0] * c + matrix[1, 1] * r + matrix[1, 2]
+            x = matrix[0, 0] * c + matrix[0, 1] * r + matrix[0, 2]
+            y = min(max(y, 0.0), h - 1.0)
+            x = min(max(x, 0.0), w - 1.0)
+            y0, x0 = np.floor(y), np.floor(x)
+            wy0 = 1.0 - (y - y0)
+            wx0 = 1.0 - (x - x0)
+            wy1, wx1 = 1.0 - wy0, 1.0 - wx0
+            i0, j0 = int(y0), int(x0)
+            i1, j1 = min(i0 + 1, h - 1) - i_origin, min(j0 + 1, w - 1) - j_origin
+            i0, j0 = i0 - i_origin, j0 - j_origin
+            v00, v01, v10, v11, t = planes[i0, j0], planes[i0, j1], planes[i1, j0], planes[i1, j1], row[c - tc]
+            for p in range(n):
+                s = 0.0
+                s += v00[p] * wy0 * wx0
+                s += v01[p] * wy0 * wx1
+                s += v10[p] * wy1 * wx0
+                s += v11[p] * wy1 * wx1
+                t[p] = s
+        for k in range(n_lamp):
+            for ch in range(n_channel):
+                p = k * n_channel + ch
+                out = rho[k, ch, r]
+                for c in range(tc, tc1):
+                    out[c] = row[c - tc, p] if inside[c - tc] else np.nan
+            p = n_lamp * n_channel + k
+            flags = saturated[k, r]
+            for c in range(tc, tc1):
+                flags[c] = inside[c - tc] and row[c - tc, p] > saturated_weight
 
 
 def to_painting_frame(mask, affine, shape):
