@@ -209,3 +209,49 @@ def test_coverage_is_the_margin_test_on_mapped_pixel_centres():
         got = coverage(affine, rows, cols, (29, 33), margin)
         assert expected.any() and not expected.all()
         np.testing.assert_array_equal(got, expected)
+
+
+@pytest.mark.parametrize("angle", [0.0, 12.0, 45.0, 91.0, 180.0])
+def test_one_pass_bilinear_warp_is_the_separate_steps_bit_for_bit(angle, monkeypatch):
+    from paintscan_dask.kernels import resampling
+
+    rng = np.random.default_rng(int(angle) + 7)
+    rows, cols = 43, 57
+    counts = rng.integers(0, 65536, (2, 3, rows, cols)).astype(np.uint16)
+    counts[0, 1, 10:12, 20], counts[1, 2, 30, 5] = 65535, 65535
+    white = rng.integers(1000, 65536, (2, 3, rows, cols)).astype(np.uint16)
+    white[1, 0, 20:23, 30:34] = 0
+    affine = placement_affine(angle, (4.3, -2.6), (cols / 2, rows / 2))
+    block = slice(2, 41), slice(-3, 50)  # reaches past the scan: uncovered pixels and clamped positions
+    r0, r1, c0, c1 = source_window(affine, *block, (rows, cols), 2)
+    matrix = np.array(affine, float)
+    matrix[:, 2] += matrix[:, :2] @ [block[1].start, block[0].start] - [c0, r0]
+    args = (counts[..., r0:r1, c0:c1], white[..., r0:r1, c0:c1], signal(), matrix, affine, *block, (rows, cols))
+    expected_rho, expected_saturated = resampling.warp_steps(*args, kernel="linear")
+    for tile in (512, 16):  # one tile; ragged tiles (39 = 2 x 16 + 7 rows)
+        monkeypatch.setattr(resampling, "WARP_TILE", tile)
+        rho, saturated = resampling.bilinear_warp(*args)
+        np.testing.assert_array_equal(rho, expected_rho)
+        np.testing.assert_array_equal(saturated, expected_saturated)
+    assert np.isnan(rho).any() and np.isfinite(rho).any() and saturated.any()
+
+
+def test_warp_does_not_depend_on_the_chunking_with_1_px_last_chunks(tmp_path):
+    rows, cols = 263, 300
+    base = smooth_image((rows, cols), 5, scale=6.0)  # steep: 0.9 of its range per 6 px
+    raw = np.stack([np.stack([np.stack([base * 9000 * (1 + 0.1 * ch + 0.05 * lamp) for ch in range(3)])
+                              for lamp in range(2)])] * 3).astype(np.uint16)
+    raw[1, 1, 2, 100, 120] = raw[2, 0, 0, 30, 250] = 65535
+    white = np.full((2, 3, rows, cols), 41000, np.uint16)
+    centre = ((cols - 1) / 2, (rows - 1) / 2)
+    affines = np.stack([placement_affine(0.0, (0, 0), (0, 0)), placement_affine(45.0, (3.7, -5.2), centre),
+                        placement_affine(-12.5, (-6.1, 2.3), centre)])
+    archive = make_archive(tmp_path / "ragged.zarr", raw, white, affines)
+    whole = aligned_cube(archive, chunk=512, dtype="float32").compute()
+    whole_saturated = saturated_cube(archive, chunk=512).compute()
+    for chunk in (131, 299):  # 263 = 2 x 131 + 1 rows; 300 = 299 + 1 columns
+        cube = aligned_cube(archive, chunk=chunk, dtype="float32")
+        assert 1 in cube.chunks[3] + cube.chunks[4]
+        np.testing.assert_array_equal(cube.compute(), whole)
+        np.testing.assert_array_equal(saturated_cube(archive, chunk=chunk).compute(), whole_saturated)
+    assert whole_saturated[1].any() and whole_saturated[2].any() and np.isnan(whole[1]).any()

@@ -21,12 +21,14 @@ from paintscan_dask.model.conventions import FULL_SCALE
 KERNELS = {"linear": 1, "cubic": 3, "quintic": 5}
 """Interpolation kernels by name: the order of the ``scipy.ndimage.map_coordinates`` spline.
 
-Not ``cv2.warpAffine``: it rounds source positions to 1/32 px in fixed point, so its
-result depends on where a chunk starts (chunked != unchunked) and adds up to 1/64 px of
-position error. ``cv2.remap`` with float32 maps does the same: on a 512 px block of a 2048 px
-archive it differs from ``map_coordinates`` by up to 8.6e-4 (values 0-28) and by 7.6e-4
-between two block layouts (``map_coordinates``: 1.5e-11). ``"linear"`` runs the compiled
-``bilinear_planes``, the same arithmetic as ``map_coordinates(order=1)``."""
+Not ``cv2.warpAffine``: it rounds source positions to 1/32 px in fixed point, so its result
+depends on where a chunk starts (chunked != unchunked) and adds up to 1/64 px of position error.
+Nor ``cv2.remap``: OpenCV 5.1 does not round float32 maps to 1/32 px, but the maps hold float32
+positions relative to the window a chunk reads, so the same pixel from two windows differs by up
+to 2.2e-5 on values in [0, 1] (2.9e-5 from ``map_coordinates``), for 15 % less time than the
+compiled ``bilinear_planes`` (4.9 against 5.7 ns per sample, one thread; ``benchmarks/remap_check.py``).
+``"linear"`` runs the compiled ``bilinear_planes`` / ``bilinear_warp``, the same arithmetic as
+``map_coordinates(order=1)``, whose values do not depend on the chunking."""
 SUPPORT_PX = {"linear": 1, "cubic": 12, "quintic": 16}
 """Margin (px) read around a window: the kernel's reach, or for the splines the decay of
 their prefilter (pole 0.27 for cubic: 0.27^12 < 1e-6), so that chunks agree to float32."""
