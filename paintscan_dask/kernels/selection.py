@@ -42,7 +42,6 @@ import inspect
 
 import numba
 import numpy as np
-from scipy import ndimage
 
 from paintscan_dask.errors import PaintscanError
 from paintscan_dask.kernels.lambertian_fit import (backward_fit, consensus_fit_numba, relative_residual,
@@ -110,6 +109,96 @@ def median_over_directions(values, valid):
     high = np.take_along_axis(ordered, (count // 2)[None], axis=0)[0]
     with np.errstate(invalid="ignore"):
         return np.where(count > 0, (low + high) / 2, np.nan)
+
+
+def quantile_over_directions_numba(values, valid, q):
+    """``quantile_over_directions`` of (D, P) arrays, compiled: each pixel's usable values sorted in
+    place of the (D, P) sort; the same values (both pick an element)."""
+    out = np.empty(values.shape[1])
+    _ranked_columns(np.ascontiguousarray(values, np.float64), np.ascontiguousarray(valid, bool), float(q), False, out)
+    return out
+
+
+def median_over_directions_numba(values, valid):
+    """``median_over_directions`` of (D, P) arrays, compiled; the same arithmetic, bit for bit."""
+    out = np.empty(values.shape[1])
+    _ranked_columns(np.ascontiguousarray(values, np.float64), np.ascontiguousarray(valid, bool), 0.5, True, out)
+    return out
+
+
+@numba.njit(nogil=True, cache=True)
+def _ranked_columns(values, valid, q, median, out):
+    """Per column p: the nearest-rank ``q`` quantile of the valid values, or (``median``) the mean of the
+    middle two as ``median_over_directions``; NaN if none."""
+    d, n_pixels = values.shape
+    kept = np.empty(d)
+    for p in range(n_pixels):
+        count = 0
+        for j in range(d):
+            if valid[j, p]:
+                v = values[j, p]
+                i = count
+                while i > 0 and kept[i - 1] > v:  # insertion sort: D is small
+                    kept[i] = kept[i - 1]
+                    i -= 1
+                kept[i] = v
+                count += 1
+        if count == 0:
+            out[p] = np.nan
+        elif median:
+            out[p] = (kept[max((count - 1) // 2, 0)] + kept[count // 2]) / 2
+        else:
+            out[p] = kept[max(int(np.rint(q * (count - 1))), 0)]
+
+
+def median_filter_numba(image, size):
+    """``ndimage.median_filter(image, size=size, mode="nearest")`` of a finite (y, x) float64 image, compiled:
+    the same value (the rank ``size**2 // 2`` element of each window, ``ndimage``'s origin)."""
+    out = np.empty(image.shape)
+    _median_filter(np.ascontiguousarray(image, np.float64), int(size), out)
+    return out
+
+
+@numba.njit(nogil=True, cache=True)
+def _median_filter(image, size, out):
+    rows, cols = image.shape
+    window = np.empty(size * size)
+    rank = size * size // 2
+    half = size // 2
+    for r in range(rows):
+        for c in range(cols):
+            n = 0
+            for a in range(size):
+                i = min(max(r - half + a, 0), rows - 1)
+                for b in range(size):
+                    window[n] = image[i, min(max(c - half + b, 0), cols - 1)]
+                    n += 1
+            out[r, c] = _select(window, rank)
+
+
+@numba.njit(nogil=True, cache=True)
+def _select(a, k):
+    """The k-th smallest of ``a`` (reordered in place): Hoare's quickselect."""
+    low, high = 0, a.size - 1
+    while low < high:
+        pivot = a[(low + high) // 2]
+        i, j = low, high
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                a[i], a[j] = a[j], a[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            high = j
+        elif k >= i:
+            low = i
+        else:
+            return a[k]
+    return a[k]
 
 
 def ratio_select(aligned, light, saturated=None, *, threshold=1.3):
@@ -199,7 +288,7 @@ def lambertian_select(aligned, light, saturated=None, *, threshold=8.0, noise=0.
     intensity, valid = intensity_and_usable(aligned, saturated)
     light = np.asarray(light, np.float64)
     for k in range(n_lamp):
-        level = quantile_over_directions(intensity[:, k], valid[:, k], 0.75)
+        level = quantile_over_directions_numba(intensity[:, k], valid[:, k], 0.75)
         valid[:, k] &= ~(intensity[:, k] < dark * level)
     scale = np.full(valid.shape[-1], float(noise))
     if scatter_px is not None and len(spatial) == 2:
@@ -243,9 +332,9 @@ def local_scatter(intensity, light, valid, spatial, *, floor, size):
     for k in range(n_lamp):
         residual[:, k], kept[:, k] = trimmed_residuals_numba(intensity[:, k], light[:, k], valid[:, k],
                                                              trim=SCATTER_TRIM)
-    per_pixel = 1.4826 * median_over_directions(residual.reshape(d * n_lamp, -1), kept.reshape(d * n_lamp, -1))
+    per_pixel = 1.4826 * median_over_directions_numba(residual.reshape(d * n_lamp, -1), kept.reshape(d * n_lamp, -1))
     per_pixel = np.where(np.isfinite(per_pixel), per_pixel, floor).reshape(spatial)  # nothing usable: the floor
-    return np.maximum(ndimage.median_filter(per_pixel, size=size, mode="nearest"), floor)
+    return np.maximum(median_filter_numba(per_pixel, size), floor)
 
 
 def _dilate(mask):
