@@ -171,6 +171,21 @@ def finite_value(v):
 
 
 @numba.njit(nogil=True, cache=True)
+def _bilinear_footprint(matrix, r, c, h, w):
+    """Neighbours (i0, j0, i1, j1) and weights (wy0, wx0, wy1, wx1) of output pixel (c, r) in an (h, w) input:
+    ``map_coordinates(order=1, mode="nearest")``'s arithmetic (``bilinear_planes``)."""
+    y = matrix[1, 0] * c + matrix[1, 1] * r + matrix[1, 2]
+    x = matrix[0, 0] * c + matrix[0, 1] * r + matrix[0, 2]
+    y = min(max(y, 0.0), h - 1.0)
+    x = min(max(x, 0.0), w - 1.0)
+    y0, x0 = np.floor(y), np.floor(x)
+    wy0 = 1.0 - (y - y0)
+    wx0 = 1.0 - (x - x0)
+    i0, j0 = int(y0), int(x0)
+    return i0, j0, min(i0 + 1, h - 1), min(j0 + 1, w - 1), wy0, wx0, 1.0 - wy0, 1.0 - wx0
+
+
+@numba.njit(nogil=True, cache=True)
 def bilinear_planes(planes, matrix, out, finite=False):
     """Bilinear resampling of ``planes`` (n, h, w) float32 into ``out`` (n, rows, cols) float32.
 
@@ -186,16 +201,7 @@ def bilinear_planes(planes, matrix, out, finite=False):
     rows, cols = out.shape[1], out.shape[2]
     for r in range(rows):
         for c in range(cols):
-            y = matrix[1, 0] * c + matrix[1, 1] * r + matrix[1, 2]
-            x = matrix[0, 0] * c + matrix[0, 1] * r + matrix[0, 2]
-            y = min(max(y, 0.0), h - 1.0)
-            x = min(max(x, 0.0), w - 1.0)
-            y0, x0 = np.floor(y), np.floor(x)
-            wy0 = 1.0 - (y - y0)
-            wx0 = 1.0 - (x - x0)
-            wy1, wx1 = 1.0 - wy0, 1.0 - wx0
-            i0, j0 = int(y0), int(x0)
-            i1, j1 = min(i0 + 1, h - 1), min(j0 + 1, w - 1)
+            i0, j0, i1, j1, wy0, wx0, wy1, wx1 = _bilinear_footprint(matrix, r, c, h, w)
             for p in range(n):
                 v00, v01, v10, v11 = planes[p, i0, j0], planes[p, i0, j1], planes[p, i1, j0], planes[p, i1, j1]
                 if not finite:
@@ -356,17 +362,8 @@ def _bilinear_interleaved(planes, i_origin, j_origin, h, w, matrix, affine, r0, 
             ya = affine[1, 0] * (c0 + c) + affine[1, 1] * (r0 + r) + affine[1, 2]
             xa = affine[0, 0] * (c0 + c) + affine[0, 1] * (r0 + r) + affine[0, 2]
             inside[c - tc] = (xa >= 0.0) & (xa <= x_last) & (ya >= 0.0) & (ya <= y_last)
-            y = matrix[1, 0] * c + matrix[1, 1] * r + matrix[1, 2]
-            x = matrix[0, 0] * c + matrix[0, 1] * r + matrix[0, 2]
-            y = min(max(y, 0.0), h - 1.0)
-            x = min(max(x, 0.0), w - 1.0)
-            y0, x0 = np.floor(y), np.floor(x)
-            wy0 = 1.0 - (y - y0)
-            wx0 = 1.0 - (x - x0)
-            wy1, wx1 = 1.0 - wy0, 1.0 - wx0
-            i0, j0 = int(y0), int(x0)
-            i1, j1 = min(i0 + 1, h - 1) - i_origin, min(j0 + 1, w - 1) - j_origin
-            i0, j0 = i0 - i_origin, j0 - j_origin
+            i0, j0, i1, j1, wy0, wx0, wy1, wx1 = _bilinear_footprint(matrix, r, c, h, w)
+            i0, j0, i1, j1 = i0 - i_origin, j0 - j_origin, i1 - i_origin, j1 - j_origin
             v00, v01, v10, v11, t = planes[i0, j0], planes[i0, j1], planes[i1, j0], planes[i1, j1], row[c - tc]
             for p in range(n):
                 s = 0.0
