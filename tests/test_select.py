@@ -248,25 +248,6 @@ def test_intensity_and_usable_is_nansum_and_usable(dtype):
         assert not valid[1, 0, 3 * 19 + 4] and not valid[2, 1, 5 * 19 + 5]
 
 
-def test_compiled_quantile_and_median_over_directions_equal_numpy():
-    from paintscan_dask.kernels.selection import (median_over_directions_numba, quantile_over_directions,
-                                                  quantile_over_directions_numba)
-
-    rng = np.random.default_rng(11)
-    values = rng.normal(size=(16, 1500))
-    values[:, :300] = np.round(values[:, :300], 1)  # ties
-    valid = rng.random(values.shape) < 0.6
-    valid[:, 0] = False  # nothing valid: NaN
-    valid[:, 1] = np.arange(16) == 5  # one value
-    valid[:, 2] = np.arange(16) < 2  # two: the median is their mean
-    for q in (0.25, 0.5, 0.75):  # q (count - 1) lands on halves: rint's rounding to even decides
-        np.testing.assert_array_equal(quantile_over_directions_numba(values, valid, q),
-                                      quantile_over_directions(values, valid, q))
-    got = median_over_directions_numba(values, valid)
-    np.testing.assert_array_equal(got, median_over_directions(values, valid))
-    assert np.isnan(got[0]) and got[1] == values[5, 1] and got[2] == (values[0, 2] + values[1, 2]) / 2
-
-
 @pytest.mark.parametrize("shape", [(23, 31), (1, 9), (7, 1)])
 def test_compiled_median_filter_is_ndimage(shape):
     from scipy import ndimage

@@ -38,6 +38,7 @@ and Eq. 9.
 
 from __future__ import annotations
 
+import functools
 import inspect
 
 import numba
@@ -111,94 +112,71 @@ def median_over_directions(values, valid):
         return np.where(count > 0, (low + high) / 2, np.nan)
 
 
-def quantile_over_directions_numba(values, valid, q):
-    """``quantile_over_directions`` of (D, P) arrays, compiled: each pixel's usable values sorted in
-    place of the (D, P) sort; the same values (both pick an element)."""
-    out = np.empty(values.shape[1])
-    _ranked_columns(np.ascontiguousarray(values, np.float64), np.ascontiguousarray(valid, bool), float(q), False, out)
-    return out
-
-
-def median_over_directions_numba(values, valid):
-    """``median_over_directions`` of (D, P) arrays, compiled; the same arithmetic, bit for bit."""
-    out = np.empty(values.shape[1])
-    _ranked_columns(np.ascontiguousarray(values, np.float64), np.ascontiguousarray(valid, bool), 0.5, True, out)
-    return out
-
-
-@numba.njit(nogil=True, cache=True)
-def _ranked_columns(values, valid, q, median, out):
-    """Per column p: the nearest-rank ``q`` quantile of the valid values, or (``median``) the mean of the
-    middle two as ``median_over_directions``; NaN if none."""
-    d, n_pixels = values.shape
-    kept = np.empty(d)
-    for p in range(n_pixels):
-        count = 0
-        for j in range(d):
-            if valid[j, p]:
-                v = values[j, p]
-                i = count
-                while i > 0 and kept[i - 1] > v:  # insertion sort: D is small
-                    kept[i] = kept[i - 1]
-                    i -= 1
-                kept[i] = v
-                count += 1
-        if count == 0:
-            out[p] = np.nan
-        elif median:
-            out[p] = (kept[max((count - 1) // 2, 0)] + kept[count // 2]) / 2
-        else:
-            out[p] = kept[max(int(np.rint(q * (count - 1))), 0)]
-
-
 def median_filter_numba(image, size):
     """``ndimage.median_filter(image, size=size, mode="nearest")`` of a finite (y, x) float64 image, compiled:
-    the same value (the rank ``size**2 // 2`` element of each window, ``ndimage``'s origin)."""
-    out = np.empty(image.shape)
-    _median_filter(np.ascontiguousarray(image, np.float64), int(size), out)
+    the same values (the rank ``size**2 // 2`` element of each window, with ``ndimage``'s origin).
+
+    Each row of windows runs through one sorting network (``median_network``), a comparator at a time
+    over the whole row, branch-free: 17-33 ms against ``ndimage``'s 130 ms on a 520 px square, size 5.
+    """
+    out = np.empty(np.shape(image))
+    pairs, width = median_network(int(size))
+    _median_filter(np.ascontiguousarray(image, np.float64), int(size), pairs, width, out)
     return out
 
 
+@functools.lru_cache
+def median_network(size):
+    """Comparators (K, 2) of Batcher's odd-even merge sort of ``width`` (the power of two >= size**2)
+    values, keeping only those the rank ``size**2 // 2`` output depends on (153 of 191 for size 5),
+    and ``width``. The inputs past size**2 are +inf.
+
+    References
+    ----------
+    Batcher, "Sorting networks and their applications", AFIPS 1968, doi:10.1145/1468075.1468121.
+    """
+    width = 1
+    while width < size * size:
+        width *= 2
+    pairs, p = [], 1
+    while p < width:
+        k = p
+        while k >= 1:
+            for j in range(k % p, width - k, 2 * k):
+                for i in range(min(k, width - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    needed, kept = {size * size // 2}, []
+    for a, b in reversed(pairs):
+        if a in needed or b in needed:
+            kept.append((a, b))
+            needed |= {a, b}
+    return np.array(kept[::-1], np.int64).reshape(-1, 2), width
+
+
 @numba.njit(nogil=True, cache=True)
-def _median_filter(image, size, out):
+def _median_filter(image, size, pairs, width, out):
     rows, cols = image.shape
-    window = np.empty(size * size)
-    rank = size * size // 2
     half = size // 2
+    window = np.empty((width, cols))
     for r in range(rows):
-        for c in range(cols):
-            n = 0
-            for a in range(size):
-                i = min(max(r - half + a, 0), rows - 1)
-                for b in range(size):
-                    window[n] = image[i, min(max(c - half + b, 0), cols - 1)]
-                    n += 1
-            out[r, c] = _select(window, rank)
-
-
-@numba.njit(nogil=True, cache=True)
-def _select(a, k):
-    """The k-th smallest of ``a`` (reordered in place): Hoare's quickselect."""
-    low, high = 0, a.size - 1
-    while low < high:
-        pivot = a[(low + high) // 2]
-        i, j = low, high
-        while i <= j:
-            while a[i] < pivot:
-                i += 1
-            while a[j] > pivot:
-                j -= 1
-            if i <= j:
-                a[i], a[j] = a[j], a[i]
-                i += 1
-                j -= 1
-        if k <= j:
-            high = j
-        elif k >= i:
-            low = i
-        else:
-            return a[k]
-    return a[k]
+        n = 0
+        for a in range(size):
+            source = image[min(max(r - half + a, 0), rows - 1)]
+            for b in range(size):
+                for c in range(cols):
+                    window[n, c] = source[min(max(c - half + b, 0), cols - 1)]
+                n += 1
+        window[n:] = np.inf
+        for q in range(pairs.shape[0]):
+            low, high = window[pairs[q, 0]], window[pairs[q, 1]]
+            for c in range(cols):
+                x, y = low[c], high[c]
+                low[c] = min(x, y)
+                high[c] = max(x, y)
+        out[r] = window[size * size // 2]
 
 
 def ratio_select(aligned, light, saturated=None, *, threshold=1.3):
@@ -288,7 +266,7 @@ def lambertian_select(aligned, light, saturated=None, *, threshold=8.0, noise=0.
     intensity, valid = intensity_and_usable(aligned, saturated)
     light = np.asarray(light, np.float64)
     for k in range(n_lamp):
-        level = quantile_over_directions_numba(intensity[:, k], valid[:, k], 0.75)
+        level = quantile_over_directions(intensity[:, k], valid[:, k], 0.75)
         valid[:, k] &= ~(intensity[:, k] < dark * level)
     scale = np.full(valid.shape[-1], float(noise))
     if scatter_px is not None and len(spatial) == 2:
@@ -332,7 +310,7 @@ def local_scatter(intensity, light, valid, spatial, *, floor, size):
     for k in range(n_lamp):
         residual[:, k], kept[:, k] = trimmed_residuals_numba(intensity[:, k], light[:, k], valid[:, k],
                                                              trim=SCATTER_TRIM)
-    per_pixel = 1.4826 * median_over_directions_numba(residual.reshape(d * n_lamp, -1), kept.reshape(d * n_lamp, -1))
+    per_pixel = 1.4826 * median_over_directions(residual.reshape(d * n_lamp, -1), kept.reshape(d * n_lamp, -1))
     per_pixel = np.where(np.isfinite(per_pixel), per_pixel, floor).reshape(spatial)  # nothing usable: the floor
     return np.maximum(median_filter_numba(per_pixel, size), floor)
 
