@@ -88,8 +88,10 @@ def _block_function(archive, affines, signal, scan_shape, kernel, dtype, what):
             return rho.astype(dtype)
         if what == "saturated":
             return sat
-        # "warped": both in one cube, saturation (exactly 0 or 1) as channel 3
-        return np.concatenate([rho, sat[:, :, None]], axis=2).astype(dtype)
+        # "warped": both in one cube, saturation (exactly 0 or 1) as channel 3, cast as it is copied in
+        both = np.empty(rho.shape[:2] + (4,) + rho.shape[3:], dtype)
+        both[:, :, :3], both[:, :, 3] = rho, sat
+        return both
     return block
 
 
