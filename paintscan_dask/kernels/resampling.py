@@ -281,7 +281,9 @@ def bilinear_warp(counts, white, signal, matrix, affine, rows, cols, scan_shape)
     shape = (rows.stop - rows.start, cols.stop - cols.start)
     rho = np.empty((n_lamp, 3) + shape, np.float32)
     saturated = np.empty((n_lamp,) + shape, bool)
-    _warp_tiles(np.asarray(counts), np.asarray(white), np.asarray(signal, np.float32), np.asarray(matrix, np.float64),
+    counts = np.asarray(counts)
+    white = np.broadcast_to(white, counts.shape)  # as ``white_normalise`` broadcasts
+    _warp_tiles(counts, white, np.asarray(signal, np.float32), np.asarray(matrix, np.float64),
                 np.asarray(affine, np.float64), rows.start, cols.start, float(scan_shape[0] - 1),
                 float(scan_shape[1] - 1), FULL_SCALE, SATURATED_WEIGHT, WARP_TILE, rho, saturated)
     return rho, saturated
