@@ -246,3 +246,17 @@ def test_intensity_and_usable_is_nansum_and_usable(dtype):
         np.testing.assert_array_equal(intensity, np.nansum(aligned.astype(np.float64), axis=2).reshape(8, 2, -1))
         np.testing.assert_array_equal(valid, usable(aligned, sat).reshape(8, 2, -1))
         assert not valid[1, 0, 3 * 19 + 4] and not valid[2, 1, 5 * 19 + 5]
+
+
+@pytest.mark.parametrize("shape", [(23, 31), (1, 9), (7, 1)])
+def test_compiled_median_filter_is_ndimage(shape):
+    from scipy import ndimage
+
+    from paintscan_dask.kernels.selection import median_filter_numba
+
+    rng = np.random.default_rng(sum(shape))
+    image = rng.random(shape)
+    image[: shape[0] // 2] = np.round(image[: shape[0] // 2], 1)  # ties
+    for size in (3, 4, 5):  # an even window: ndimage's origin
+        np.testing.assert_array_equal(median_filter_numba(image, size),
+                                      ndimage.median_filter(image, size=size, mode="nearest"))

@@ -38,11 +38,11 @@ and Eq. 9.
 
 from __future__ import annotations
 
+import functools
 import inspect
 
 import numba
 import numpy as np
-from scipy import ndimage
 
 from paintscan_dask.errors import PaintscanError
 from paintscan_dask.kernels.lambertian_fit import (backward_fit, consensus_fit_numba, relative_residual,
@@ -110,6 +110,73 @@ def median_over_directions(values, valid):
     high = np.take_along_axis(ordered, (count // 2)[None], axis=0)[0]
     with np.errstate(invalid="ignore"):
         return np.where(count > 0, (low + high) / 2, np.nan)
+
+
+def median_filter_numba(image, size):
+    """``ndimage.median_filter(image, size=size, mode="nearest")`` of a finite (y, x) float64 image, compiled:
+    the same values (the rank ``size**2 // 2`` element of each window, with ``ndimage``'s origin).
+
+    Each row of windows runs through one sorting network (``median_network``), a comparator at a time
+    over the whole row, branch-free: 17-33 ms against ``ndimage``'s 130 ms on a 520 px square, size 5.
+    """
+    out = np.empty(np.shape(image))
+    pairs, width = median_network(int(size))
+    _median_filter(np.ascontiguousarray(image, np.float64), int(size), pairs, width, out)
+    return out
+
+
+@functools.lru_cache
+def median_network(size):
+    """Comparators (K, 2) of Batcher's odd-even merge sort of ``width`` (the power of two >= size**2)
+    values, keeping only those the rank ``size**2 // 2`` output depends on (153 of 191 for size 5),
+    and ``width``. The inputs past size**2 are +inf.
+
+    References
+    ----------
+    Batcher, "Sorting networks and their applications", AFIPS 1968, doi:10.1145/1468075.1468121.
+    """
+    width = 1
+    while width < size * size:
+        width *= 2
+    pairs, p = [], 1
+    while p < width:
+        k = p
+        while k >= 1:
+            for j in range(k % p, width - k, 2 * k):
+                for i in range(min(k, width - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    needed, kept = {size * size // 2}, []
+    for a, b in reversed(pairs):
+        if a in needed or b in needed:
+            kept.append((a, b))
+            needed |= {a, b}
+    return np.array(kept[::-1], np.int64).reshape(-1, 2), width
+
+
+@numba.njit(nogil=True, cache=True)
+def _median_filter(image, size, pairs, width, out):
+    rows, cols = image.shape
+    half = size // 2
+    window = np.empty((width, cols))
+    for r in range(rows):
+        n = 0
+        for a in range(size):
+            source = image[min(max(r - half + a, 0), rows - 1)]
+            for b in range(size):
+                for c in range(cols):
+                    window[n, c] = source[min(max(c - half + b, 0), cols - 1)]
+                n += 1
+        window[n:] = np.inf
+        for q in range(pairs.shape[0]):
+            low, high = window[pairs[q, 0]], window[pairs[q, 1]]
+            for c in range(cols):
+                x, y = low[c], high[c]
+                low[c] = min(x, y)
+                high[c] = max(x, y)
+        out[r] = window[size * size // 2]
 
 
 def ratio_select(aligned, light, saturated=None, *, threshold=1.3):
@@ -245,7 +312,7 @@ def local_scatter(intensity, light, valid, spatial, *, floor, size):
                                                              trim=SCATTER_TRIM)
     per_pixel = 1.4826 * median_over_directions(residual.reshape(d * n_lamp, -1), kept.reshape(d * n_lamp, -1))
     per_pixel = np.where(np.isfinite(per_pixel), per_pixel, floor).reshape(spatial)  # nothing usable: the floor
-    return np.maximum(ndimage.median_filter(per_pixel, size=size, mode="nearest"), floor)
+    return np.maximum(median_filter_numba(per_pixel, size), floor)
 
 
 def _dilate(mask):
