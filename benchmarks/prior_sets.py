@@ -182,19 +182,24 @@ def tests_of(measured, seed):
             "KM mixtures": base.random_km_mixtures(measured, TEST_KM, np.random.default_rng(seed))}
 
 
-def cpu_cost(prior, H, n, seed):
-    """CPU s of the first call (cells built) and CPU us/px (median of 3 calls) on n synthetic pixels."""
+def cpu_costs(priors, H, n, seed, repeats=5):
+    """Per prior: CPU s of its first call (cells built, empty cache) and CPU us/px (median of ``repeats``
+    calls, interleaved over the priors) on n synthetic pixels (``reflectance_estimators.timing_pixels``)."""
     rho, count, sigma2, _ = base.timing_pixels(n, np.random.default_rng(seed), H)
-    fresh = Prior(prior.samples, name=prior.name)
-    t0 = time.process_time()
-    estimation.estimate_reflectance(rho, H, method=METHOD, prior=fresh, noise=sigma2, count=count)
-    first = time.process_time() - t0
-    per = []
-    for _ in range(3):
+    estimation.estimate_reflectance(rho[:, :256], H, method=METHOD, prior=Prior(priors[0].samples), noise=sigma2,
+                                    count=count[:, :256])  # compiles the kernels before anything is timed
+    fresh = [Prior(p.samples, name=p.name) for p in priors]
+    first, per = [], [[] for _ in fresh]
+    for prior in fresh:
         t0 = time.process_time()
-        estimation.estimate_reflectance(rho, H, method=METHOD, prior=fresh, noise=sigma2, count=count)
-        per.append(time.process_time() - t0)
-    return first, 1e6 * np.median(per) / n
+        estimation.estimate_reflectance(rho, H, method=METHOD, prior=prior, noise=sigma2, count=count)
+        first.append(time.process_time() - t0)
+    for _ in range(repeats):
+        for times, prior in zip(per, fresh):
+            t0 = time.process_time()
+            estimation.estimate_reflectance(rho, H, method=METHOD, prior=prior, noise=sigma2, count=count)
+            times.append(time.process_time() - t0)
+    return [(f, 1e6 * np.median(t) / n, 1e6 * min(t) / n, 1e6 * max(t) / n) for f, t in zip(first, per)]
 
 
 def main(argv=None):
@@ -213,6 +218,8 @@ def main(argv=None):
     parser.add_argument("--nearest", action="store_true",
                         help="held-out priors: only print how near their samples come to the test patches")
     parser.add_argument("--timing", type=int, metavar="N")
+    parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats of --timing")
+    parser.add_argument("--timing-only", action="store_true", help="held-out: only the --timing table")
     parser.add_argument("--exclude-rmse", type=float,
                         help="leave out candidate samples this close to a test spectrum (default: same_paint_rmse())")
     args = parser.parse_args(argv)
@@ -276,36 +283,35 @@ def main(argv=None):
         tests = {**{f"colorchecker {k}": v for k, v in tests_of(cc, args.seed).items()}, "colorchecker-ohta": ohta}
         held_out = np.vstack([cc, ohta])
         print("\n### held-out test (mean RMSE / DE2000 of local-wiener-bounded; mean signed error at 400, 700 nm)\n")
-        print("| prior | rule | added | prior spectra | ColorChecker | KM mixtures of it | ColorChecker (Ohta) |"
-              + (" first call CPU s | CPU us/px |" if args.timing else ""))
-        print("|---|---|---|---|---|---|---|" + ("---|---|" if args.timing else ""))
         base_measured = np.vstack([reflectance_set(n) for n in DEFAULT_PRIOR_SETS])
-        if args.timing:  # compiles the kernels before the first row is timed
-            cpu_cost(build_prior(DEFAULT_PRIOR_SETS, [], "default"), H, 256, args.seed)
         rows = [("default", "-", np.zeros((0, WAVELENGTHS.size)))]
         for name, cand in candidates.items():
-            rule = chosen.get(name, "all")
-            rows.append((name, rule, select(exclude_near(cand, held_out, radius), base_measured, rule)))
+            rows.append((name, chosen.get(name, "all"), select(exclude_near(cand, held_out, radius), base_measured,
+                                                                chosen.get(name, "all"))))
+        priors = [build_prior(DEFAULT_PRIOR_SETS, extra, name) for name, _, extra in rows]
         if args.nearest:
             print("| prior | rule | added | nearest prior sample to a ColorChecker patch: median RMSE | min | "
                   "to an Ohta patch: median | min |")
             print("|---|---|---|---|---|---|---|")
-            for name, rule, extra in rows:
-                samples = build_prior(DEFAULT_PRIOR_SETS, extra, name).samples
-                d1, d2 = nearest_rmse(cc, samples), nearest_rmse(ohta, samples)
+            for (name, rule, extra), prior in zip(rows, priors):
+                d1, d2 = nearest_rmse(cc, prior.samples), nearest_rmse(ohta, prior.samples)
                 print(f"| {name} | {rule} | {len(extra)} | {np.median(d1):.4f} | {d1.min():.4f} | "
                       f"{np.median(d2):.4f} | {d2.min():.4f} |")
             return
-        for name, rule, extra in rows:
-            prior = build_prior(DEFAULT_PRIOR_SETS, extra, name)
-            res = score(prior, tests, H, args.seed + 1, args.noise_seeds)
-            cost = ""
-            if args.timing:
-                first, per = cpu_cost(prior, H, args.timing, args.seed)
-                cost = f" {first:.1f} | {per:.2f} |"
-            print(f"| {name} | {rule} | {len(extra)} | {len(prior)} | "
-                  + " | ".join(f"{e:.4f} / {de:.2f} ({lo:+.3f}, {hi:+.3f})" for e, de, lo, hi in res.values())
-                  + " |" + cost, flush=True)
+        if not args.timing_only:
+            print("| prior | rule | added | prior spectra | ColorChecker | KM mixtures of it | ColorChecker (Ohta) |")
+            print("|---|---|---|---|---|---|---|")
+            for (name, rule, extra), prior in zip(rows, priors):
+                res = score(prior, tests, H, args.seed + 1, args.noise_seeds)
+                print(f"| {name} | {rule} | {len(extra)} | {len(prior)} | "
+                      + " | ".join(f"{e:.4f} / {de:.2f} ({lo:+.3f}, {hi:+.3f})" for e, de, lo, hi in res.values())
+                      + " |", flush=True)
+        if args.timing:
+            print(f"\n### CPU cost on {args.timing} synthetic pixels, {args.repeats} interleaved repeats\n")
+            print("| prior | prior spectra | first call (cells built) CPU s | CPU us/px median | min-max |")
+            print("|---|---|---|---|---|")
+            for prior, (first, med, lo, hi) in zip(priors, cpu_costs(priors, H, args.timing, args.seed, args.repeats)):
+                print(f"| {prior.name} | {len(prior)} | {first:.2f} | {med:.2f} | {lo:.2f}-{hi:.2f} |")
 
 
 if __name__ == "__main__":
