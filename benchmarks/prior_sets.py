@@ -212,6 +212,7 @@ def main(argv=None):
     parser.add_argument("--test-rule", nargs="*", metavar="NAME=RULE",
                         help="rule per candidate for the held-out test (default: best mean dev RMSE)")
     parser.add_argument("--dev-sets", nargs="*", help="candidates (or 'union') to score on development (default: all)")
+    parser.add_argument("--test-sets", nargs="*", help="candidates (or 'union') for the held-out test (default: all)")
     parser.add_argument("--skip-dev", action="store_true")
     parser.add_argument("--skip-test", action="store_true")
     parser.add_argument("--no-union", action="store_true")
@@ -286,6 +287,8 @@ def main(argv=None):
         base_measured = np.vstack([reflectance_set(n) for n in DEFAULT_PRIOR_SETS])
         rows = [("default", "-", np.zeros((0, WAVELENGTHS.size)))]
         for name, cand in candidates.items():
+            if args.test_sets and name not in args.test_sets:
+                continue
             rows.append((name, chosen.get(name, "all"), select(exclude_near(cand, held_out, radius), base_measured,
                                                                 chosen.get(name, "all"))))
         priors = [build_prior(DEFAULT_PRIOR_SETS, extra, name) for name, _, extra in rows]
