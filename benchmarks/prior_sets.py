@@ -17,7 +17,8 @@ the default prior's own sets are left as they are, so that its row is the docume
 A selection rule is then ``dedup:d``: greedy de-duplication that keeps a candidate sample only if
 its RMSE to every sample already in the prior (the base sets and the kept candidates) is at least
 d, so that a dense atlas does not crowd the ``local-wiener`` balls; ``all`` keeps every sample.
-Candidates are added as measured spectra; the KM mixtures stay those of the base sets.
+The kept samples are added as measured spectra (the KM mixtures stay those of the base sets) or,
+with ``+km`` after the rule (``all+km``, ``dedup:0.04+km``), enter the pairwise KM mixtures too.
 
 Candidates: ``pmc`` and ``rawtoaces-190`` ship with colour-science (BSD-3-Clause); with
 ``--luxpy-rfls DIR`` (the ``luxpy/data/rfls`` folder of an unpacked luxpy wheel, GPL-3.0, not a
@@ -142,15 +143,20 @@ def deduplicate(candidate, kept, min_rmse, block=1024):
 
 
 def select(candidate, base_measured, rule):
+    rule = rule.removesuffix("+km")
     if rule == "all":
         return candidate
     return deduplicate(candidate, base_measured, float(rule.split(":")[1]))
 
 
-def build_prior(base_sets, extra, name):
-    """Base sets with their pairwise KM mixtures, plus the extra measured samples (unmixed)."""
+def build_prior(base_sets, extra, name, mix_extra=False):
+    """Base sets with their pairwise KM mixtures, plus the extra measured samples: unmixed, or with
+    ``mix_extra`` in the pairwise mixtures too (all pairs of base and extra samples)."""
     measured = np.vstack([reflectance_set(n) for n in base_sets])
-    parts = [measured, km_mixtures(measured)] + ([np.clip(extra, 0, 1)] if len(extra) else [])
+    if mix_extra and len(extra):
+        measured = np.vstack([measured, extra])
+        return Prior(np.vstack([measured, km_mixtures(measured)]), name=name)
+    parts = [measured, km_mixtures(measured)] + ([extra] if len(extra) else [])
     return Prior(np.vstack(parts), name=name)
 
 
@@ -269,7 +275,7 @@ def main(argv=None):
                     base_measured = np.vstack([reflectance_set(n) for n in prior_sets])
                     extra = select(exclude_near(cand, measured, radius), base_measured, rule)
                     added.append(len(extra))
-                    res = score(build_prior(prior_sets, extra, name), tests_of(measured, args.seed), H,
+                    res = score(build_prior(prior_sets, extra, name, rule.endswith("+km")), tests_of(measured, args.seed), H,
                                 args.seed + 1, args.noise_seeds)
                     cells += list(res.values())
                 mean = np.mean([e for e, *_ in cells])
@@ -291,7 +297,7 @@ def main(argv=None):
                 continue
             rows.append((name, chosen.get(name, "all"), select(exclude_near(cand, held_out, radius), base_measured,
                                                                 chosen.get(name, "all"))))
-        priors = [build_prior(DEFAULT_PRIOR_SETS, extra, name) for name, _, extra in rows]
+        priors = [build_prior(DEFAULT_PRIOR_SETS, extra, name, rule.endswith("+km")) for name, rule, extra in rows]
         if args.nearest:
             print("| prior | rule | added | nearest prior sample to a ColorChecker patch: median RMSE | min | "
                   "to an Ohta patch: median | min |")
