@@ -104,6 +104,7 @@ REFLECTANCE_SETS = {
     "cie2017-tcs": _cfi2017,
     "nist-cqs": _nist_cqs,
     "cie1995-tcs": _cie_tcs,
+    "pmc": lambda: _colourchecker("PMC"),
 }
 """Measured reflectance sets shipped with colour-science, by name.
 
@@ -112,6 +113,15 @@ REFLECTANCE_SETS = {
 - ``cie2017-tcs``: the 99 colour evaluation samples of CIE 224:2017 / TM-30.
 - ``nist-cqs``: the 15 samples of the NIST colour quality scale 9.0.
 - ``cie1995-tcs``: the 14 test colour samples of CIE 13.3 (CRI).
+- ``pmc``: the 30 patches of the preferred memory colour chart (skin tones, foods, foliage, sky,
+  unitary hues, a grey scale), measured 400..700 nm in 10 nm steps; Luo, M. R. (2024), Color Res.
+  Appl., doi:10.1002/col.22940, as shipped by colour-science (BSD-3-Clause). Not in the default
+  prior: 4 of its patches are copies of ColorChecker patches (within the RMSE 0.0133 that parts two
+  laboratories' spectra of one patch), so with it the simulator's paints would no longer all be
+  unseen. Mixed into the default prior's KM mixtures with those copies left out, it lowered the
+  held-out RMSE by 12 % (ColorChecker), 6 % (its KM mixtures) and 6 % (Ohta's ColorChecker), by
+  8, 5 and 0 % with its near relatives of them (RMSE 0.025) left out too;
+  ``benchmarks/prior_sets.py``, ``docs/accuracy.md`` ("Richer measured priors").
 """
 
 
