@@ -1,9 +1,9 @@
-"""Does a richer measured prior help paints that it does not contain? (run by hand, ~25 min on 2 cores)
+"""Does a richer measured prior help paints that it does not contain? (by hand; ~10 min, ~1.5 h with luxpy's sets)
 
 Candidate measured reflectance sets are added to the default prior (``priors.DEFAULT_PRIOR_SETS`` and
 their pairwise KM mixtures) and the default estimator (``local-wiener-bounded``) is scored as in
-``benchmarks/reflectance_estimators.py`` (same simulated instrument and noise, its ``observe`` and
-``evaluate``):
+``benchmarks/reflectance_estimators.py`` (its simulated instrument and noise, ``observe``, drawn as its
+``evaluate`` draws them, the same draws for every prior):
 
 - **development** (used to choose the selection rule): prior from one family of the default
   prior's sets plus the candidate, test on the other family and 200 KM mixtures of it;
@@ -25,11 +25,15 @@ Candidates: ``pmc`` and ``rawtoaces-190`` ship with colour-science (BSD-3-Clause
 dependency) also ``tm30-4880``, ``munsell-1269``, ``cri2012-r210``, ``opstelten-215`` and ``capbone``.
 
     python benchmarks/prior_sets.py [--noise-seeds 10] [--luxpy-rfls DIR] [--sets NAME ...]
-    python benchmarks/prior_sets.py --rules all dedup:0.01 dedup:0.02 dedup:0.04 --skip-test
+    python benchmarks/prior_sets.py --luxpy-rfls DIR --noise-seeds 3 --skip-test [--rules all dedup:0.02 ...]
+    python benchmarks/prior_sets.py --luxpy-rfls DIR --noise-seeds 10 --skip-dev --test-rule pmc=all+km ...
+
+Without ``--test-rule`` a candidate's held-out rule is the one with the lowest mean development RMSE.
 
 ``--nearest`` prints, instead of the held-out scores, how near each held-out prior's samples
-(measured and mixtures) come to the ColorChecker patches. ``--timing N`` also times the estimator per prior on N synthetic pixels (``reflectance_estimators``'s
-``timing_pixels``) in CPU seconds, with the cost of building its cells (first call, empty cache).
+(measured and mixtures) come to the ColorChecker patches. ``--timing N`` also times the estimator
+per prior on N synthetic pixels (``reflectance_estimators.timing_pixels``) in CPU seconds, with the
+cost of its first call, which builds the prior's cells.
 """
 
 from __future__ import annotations
@@ -53,13 +57,8 @@ from paintscan_dask.model.spectra import _resample, reflectance_set  # noqa: E40
 METHOD = estimation.DEFAULT_METHOD
 TEST_KM = 200
 MAX_UNSELECTED = 20000
-"""Rule ``all`` is skipped for larger candidates (capbone's 114120 spectra: cells of ~15 s and ~100 MB a prior)."""
-
-
-def _colour_pmc():
-    import colour
-
-    return np.array([_resample(sd) for sd in colour.SDS_COLOURCHECKERS["PMC"].values()])
+"""Rule ``all`` is skipped for larger candidates (capbone's 114120 spectra): a prior of 31944 spectra
+already took 8 CPU s to build its cells."""
 
 
 def _colour_rawtoaces():
@@ -92,7 +91,7 @@ def luxpy_loaders(folder):
 
 
 def candidate_sets(luxpy_rfls=None):
-    loaders = {"pmc": _colour_pmc, "rawtoaces-190": _colour_rawtoaces}
+    loaders = {"pmc": lambda: reflectance_set("pmc"), "rawtoaces-190": _colour_rawtoaces}
     if luxpy_rfls:
         loaders.update(luxpy_loaders(luxpy_rfls))
     return loaders
