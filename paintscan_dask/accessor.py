@@ -30,7 +30,7 @@ MAX_RENDER_PX = 4096 * 4096
 
 @xr.register_dataset_accessor("paintscan")
 class PaintscanAccessor:
-    """Spectra, band images, colour, normal maps, height profiles and the measurement points of an archive."""
+    """Spectra and their sd, band images, colour, normal maps, height profiles and the measurement points."""
 
     def __init__(self, ds: xr.Dataset):
         self._ds = ds
@@ -62,6 +62,16 @@ class PaintscanAccessor:
         return xr.DataArray(values, dims="wavelength", coords={"wavelength": reflectance.wavelength},
                             name="reflectance",
                             attrs={**reflectance.attrs, "x_mm": x_mm, "y_mm": y_mm, "radius_mm": radius_mm})
+
+    def spectrum_sd(self, x_mm: float, y_mm: float, radius_mm: float = 0.0) -> xr.DataArray:
+        """The sd of the reflectance estimate's error (wavelength) at a point, over the same pixels as
+        ``spectrum``: ``reflectance_sd`` (stored every 25 nm) interpolated linearly to the 61 wavelengths."""
+        sd = self._require("reflectance_sd")
+        self._check_inside(x_mm, y_mm)
+        values = sample_discs(sd, [(x_mm, y_mm)], pitch_mm=self.pitch_mm, radius_mm=radius_mm)[0]
+        return xr.DataArray(np.interp(WAVELENGTHS, sd.sd_wavelength.values, values), dims="wavelength",
+                            coords={"wavelength": WAVELENGTHS}, name="reflectance_sd",
+                            attrs={**sd.attrs, "x_mm": x_mm, "y_mm": y_mm, "radius_mm": radius_mm})
 
     def band(self, nm: float) -> xr.DataArray:
         """The reflectance image (y, x) at ``nm``, linearly interpolated between the two nearest of the

@@ -15,7 +15,8 @@ import xarray as xr
 from scipy import ndimage
 
 from paintscan_dask.chunking import with_halo_blocks
-from paintscan_dask.evaluation.spectro import spectro_point_errors
+from paintscan_dask.evaluation.spectro import sample_discs, spectro_point_errors
+from paintscan_dask.model.conventions import WAVELENGTHS
 
 LID_PAINT = 0
 """Paint index of the bed's lid in the simulator's truth: not part of the painting."""
@@ -90,13 +91,47 @@ def height_errors(height, true_height, mask) -> dict:
 
 
 def spectro_errors(archive: xr.Dataset, *, radius_mm: float | None = None):
-    """The reflectance at the spectro points against the measurements (``SpectroComparison``)."""
+    """The reflectance at the spectro points against the measurements (``SpectroComparison``).
+
+    Where the archive holds ``spectro_held_out`` (the reflectance stage adapted its prior to the
+    points), each point is scored by the estimate that did not use its reading; else by the
+    archive's reflectance over the point's disc. With ``reflectance_sd``, its disc mean comes along.
+    """
     if "spectro_reflectance" not in archive or "reflectance" not in archive:
         return None
     radius = radius_mm or archive.spectro_reflectance.attrs.get("spot_radius_mm", 0.5)
     xy = np.column_stack([archive.spectro_x.values, archive.spectro_y.values])
+    pitch = float(archive.attrs["pixel_pitch_mm"])
+    held_out = archive.spectro_held_out.values if "spectro_held_out" in archive else None
+    sd = None
+    if "reflectance_sd" in archive:
+        sd = sample_discs(archive.reflectance_sd.data, xy, pitch_mm=pitch, radius_mm=float(radius))
+        sd = np.array([np.interp(WAVELENGTHS, archive.sd_wavelength.values, row) for row in sd])
     return spectro_point_errors(archive.reflectance.data, xy, archive.spectro_reflectance.values,
-                                pitch_mm=float(archive.attrs["pixel_pitch_mm"]), radius_mm=float(radius))
+                                pitch_mm=pitch, radius_mm=float(radius), estimate=held_out, sd=sd)
+
+
+def sd_coverage(archive: xr.Dataset, truth: xr.Dataset, mask) -> dict:
+    """Fraction of (pixel, wavelength) samples whose true reflectance lies within +-1 ``reflectance_sd``.
+
+    At the wavelengths ``reflectance_sd`` is stored at, over ``mask`` (y, x); the truth is
+    ``paint_reflectance[paint]`` of the simulator. ``all``, ``ends`` (400-425 and 675-700 nm) and
+    ``middle`` (450-650 nm).
+    """
+    nm = archive.sd_wavelength.values
+    index = np.searchsorted(WAVELENGTHS, nm)
+    table = np.asarray(truth.paint_reflectance.values[:, index].T, dtype=np.float32)  # (k, paints)
+    sd = da.asarray(archive.reflectance_sd.data)
+    estimate = da.asarray(archive.reflectance.isel(wavelength=index).data).rechunk(sd.chunks)
+    paint = da.asarray(truth.paint.data).rechunk(sd.chunks[1:])
+    true = da.map_blocks(lambda p: table[:, p], paint, new_axis=0, chunks=((len(nm),),) + paint.chunks,
+                         dtype=np.float32)
+    scored = da.asarray(mask).rechunk(sd.chunks[1:])[None] & da.isfinite(estimate) & da.isfinite(sd)
+    inside = scored & (abs(estimate - true) <= sd)
+    hits, total = dask.compute(inside.sum(axis=(1, 2)), scored.sum(axis=(1, 2)))
+    ends, middle = (nm <= 425) | (nm >= 675), (nm >= 450) & (nm <= 650)
+    return {name: float(hits[sel].sum() / max(total[sel].sum(), 1))
+            for name, sel in (("all", slice(None)), ("ends", ends), ("middle", middle))}
 
 
 def table1(archive: xr.Dataset, truth: xr.Dataset | None = None) -> dict:
@@ -119,6 +154,8 @@ def table1(archive: xr.Dataset, truth: xr.Dataset | None = None) -> dict:
     if "height" in archive:
         rows.update({f"height_{k}_um": v for k, v in height_errors(archive.height.data, truth.height.data,
                                                                     mask).items()})
+    if "reflectance_sd" in archive and "paint_reflectance" in truth:
+        rows.update({f"reflectance_sd_coverage_{k}": v for k, v in sd_coverage(archive, truth, mask).items()})
     return rows
 
 

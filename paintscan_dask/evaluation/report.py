@@ -50,6 +50,9 @@ ROW_NAMES = {
     "normal_present": "share of the painting with a normal (%)",
     "height_mean_um": "height error mean (um)",
     "height_max_um": "height error max (um)",
+    "reflectance_sd_coverage_all": "true reflectance within +-1 sd (% of pixels x wavelengths)",
+    "reflectance_sd_coverage_ends": "... at 400-425 and 675-700 nm (%)",
+    "reflectance_sd_coverage_middle": "... at 450-650 nm (%)",
 }
 STYLE = """
 body{font-family:system-ui,sans-serif;font-size:16px;line-height:1.45;max-width:1040px;margin:1.5em auto;
@@ -238,7 +241,7 @@ def _table1(ds, truth, system_rows) -> str:
             "<i>River</i> (Tominaga et al., Table 1)." + ("" if truth is not None else
             " Without a ground truth only the spectro points can be scored.") + "</p>"
             + _table(["quantity", "this archive", "paper (scanner)"],
-                     [[ROW_NAMES[k], _percent(v) if k == "normal_present" else v, PAPER_TABLE1.get(k, "")]
+                     [[ROW_NAMES[k], _percent(v) if k == "normal_present" or "coverage" in k else v, PAPER_TABLE1.get(k, "")]
                       for k, v in rows.items()] + [[name, *values] for name, values in system_rows.items()]))
 
 
@@ -259,6 +262,9 @@ def _colour(ds, grid, spectro) -> str:
                        [[i + 1, f"{x:.2f}", f"{y:.2f}", f"{r:.4f}", f"{e:.2f}"] for i, ((x, y), r, e) in
                         enumerate(zip(spectro.xy_mm, spectro.rmse, spectro.de2000))])
         table += f"<p>mean RMSE {spectro.mean_rmse:.4f},<br>mean DE2000 {spectro.mean_de2000:.2f}</p>"
+        if spectro.held_out:
+            table += ("<p>Each point scored by the estimate without its own reading (leave-one-out): the "
+                      "reflectance stage adapted its prior to the other points.</p>")
     return f"<h2>Colour and measurement points</h2><div class='side'>{figure}<div>{table}</div></div>"
 
 
@@ -266,11 +272,15 @@ def _spectra(ds, spectro) -> str:
     from paintscan_dask.evaluation.spectro import plot_spectro_points
 
     radius = ds.spectro_reflectance.attrs.get("spot_radius_mm", 0.5)
+    estimate = ("the estimate that did not use the point's reading (leave-one-out; red)" if spectro.held_out
+                else f"the estimate averaged over the spot, radius {radius:g} mm (red)")
+    band = (f"; the band: +-1 sd of the estimate (reflectance_sd, {ds.reflectance_sd.attrs.get('calibrated_on')})"
+            if spectro.sd is not None else "")
     return "<h2>Spectro points (Fig. 8)</h2>" + _figure(
         plot_spectro_points(spectro),
         f"Reflectance factor against wavelength (nm) at each spectro point: the spectrophotometer's reading "
-        f"(black) and the estimate averaged over the spot, radius {radius:g} mm (red); RMSE over the 61 "
-        f"wavelengths and CIE DE2000 under D65.", "spectra at the spectro points")
+        f"(black) and {estimate}{band}; RMSE over the 61 wavelengths and CIE DE2000 under D65.",
+        "spectra at the spectro points")
 
 
 def _laser_table(ds, truth) -> str:

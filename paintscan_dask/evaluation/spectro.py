@@ -29,6 +29,8 @@ class SpectroComparison:
     measured: np.ndarray  # (n, 61)
     rmse: np.ndarray  # (n,)
     de2000: np.ndarray  # (n,)
+    held_out: bool = False  # the estimates did not use the readings they are scored against
+    sd: np.ndarray | None = None  # (n, 61) the estimate's sd, where the archive has one
 
     @property
     def mean_rmse(self) -> float:
@@ -67,7 +69,8 @@ def sample_discs(reflectance_array, xy_mm, *, pitch_mm, radius_mm=0.5) -> np.nda
     return out
 
 
-def spectro_point_errors(reflectance_array, xy_mm, measured, *, pitch_mm, radius_mm=0.5) -> SpectroComparison:
+def spectro_point_errors(reflectance_array, xy_mm, measured, *, pitch_mm, radius_mm=0.5, estimate=None,
+                         sd=None) -> SpectroComparison:
     """Score an estimate at the spectro points: per-point RMSE and CIE DE2000 (D65, 2 degree).
 
     Parameters
@@ -84,6 +87,10 @@ def spectro_point_errors(reflectance_array, xy_mm, measured, *, pitch_mm, radius
         Radius of the averaging disc: the spectro-radiometer's spot, no larger than the uniform
         paint area around the points (the simulator picks points whose disc of
         ``min(0.6, side / 60)`` mm holds one paint: ~0.17 mm on a 384 px test painting).
+    estimate : array_like (n, 61) or None
+        Held-out estimates at the points (``spectro_held_out``), scored instead of the discs.
+    sd : array_like (n, 61) or None
+        The estimate's sd at the points, carried along for the plot.
     """
     from paintscan_dask.model.colour import delta_e2000, rmse
 
@@ -91,13 +98,17 @@ def spectro_point_errors(reflectance_array, xy_mm, measured, *, pitch_mm, radius
     measured = np.asarray(measured, dtype=np.float64)
     if measured.shape != (len(xy), WAVELENGTHS.size):
         raise PaintscanError(f"measured must be ({len(xy)}, {WAVELENGTHS.size}), got {measured.shape}")
-    est = sample_discs(reflectance_array, xy, pitch_mm=pitch_mm, radius_mm=radius_mm)
-    return SpectroComparison(xy, est, measured, rmse(est, measured), delta_e2000(est, measured))
+    held_out = estimate is not None
+    est = (np.asarray(estimate, dtype=np.float64) if held_out
+           else sample_discs(reflectance_array, xy, pitch_mm=pitch_mm, radius_mm=radius_mm))
+    return SpectroComparison(xy, est, measured, rmse(est, measured), delta_e2000(est, measured), held_out,
+                             None if sd is None else np.asarray(sd, dtype=np.float64))
 
 
 def plot_spectro_points(comparison: SpectroComparison, *, columns=4, title=None):
     """A grid of small panels, estimate (red) vs measurement (black) per point, like the paper's Fig. 8.
 
+    With the estimate's sd (``comparison.sd``), a red band of +-1 sd around it.
     Panels are numbered as the points (1, 2, ...); text is at least ``map_figure.FONT_PT`` at the figure's
     size. Returns a ``matplotlib.figure.Figure`` (not shown; save it with ``fig.savefig``).
     """
@@ -117,12 +128,16 @@ def plot_spectro_points(comparison: SpectroComparison, *, columns=4, title=None)
             axes.ravel()[i - columns].tick_params(labelbottom=True)  # the last panel of its column
             continue
         ax.plot(WAVELENGTHS, comparison.measured[i], color="black", lw=1.2, label="measured")
-        ax.plot(WAVELENGTHS, comparison.estimate[i], color="red", lw=1.2, label="estimated")
+        label = "estimated (held out)" if comparison.held_out else "estimated"
+        if comparison.sd is not None:
+            ax.fill_between(WAVELENGTHS, comparison.estimate[i] - comparison.sd[i],
+                            comparison.estimate[i] + comparison.sd[i], color="red", alpha=0.2, lw=0, label="±1 sd")
+        ax.plot(WAVELENGTHS, comparison.estimate[i], color="red", lw=1.2, label=label)
         ax.set_title(f"{i + 1}: RMSE {comparison.rmse[i]:.3f}, ΔE₀₀ {comparison.de2000[i]:.2f}", fontsize=FONT_PT)
         ax.set_ylim(0, 1)
         ax.set_xticks([400, 500, 600, 700])
         ax.tick_params(labelsize=FONT_PT)
-    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="upper right", ncols=2, fontsize=FONT_PT,
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="upper right", ncols=3, fontsize=FONT_PT,
                frameon=False, bbox_to_anchor=(1 - 0.1 / width, 1 - 0.02 / height))
     fig.supxlabel("wavelength (nm)", fontsize=FONT_PT + 1, y=0.1 / height, va="bottom")
     fig.supylabel("reflectance factor", fontsize=FONT_PT + 1, x=0.1 / width, ha="left")

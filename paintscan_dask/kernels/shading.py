@@ -20,7 +20,8 @@ import numba
 import numpy as np
 
 from paintscan_dask.errors import PaintscanError
-from paintscan_dask.kernels.estimation import DEFAULT_METHOD, estimate_reflectance, float_dtype
+from paintscan_dask.kernels.adaptation import posterior_sd
+from paintscan_dask.kernels.estimation import DEFAULT_METHOD, check_method, estimate_reflectance, float_dtype
 from paintscan_dask.model.conventions import CHANNELS, DEFAULT_INCIDENCE_DEG
 
 REFLECTANCE_DTYPE = np.float32
@@ -290,19 +291,44 @@ def moderated_count(count, ss, dof, noise, noise_dof) -> np.ndarray:
 
 def reflectance_kernel(aligned, valid, normal, light, H, *, incidence_deg=DEFAULT_INCIDENCE_DEG,
                        method=DEFAULT_METHOD, prior=None, noise, noise_dof=None, min_shading=MIN_SHADING,
-                       metric_noise=None):
+                       metric_noise=None, shift=None):
     """Kernel: observation stack tile -> reflectance tile (61, y, x) float32.
 
     ``noise`` is sigma^2 per band; with ``noise_dof`` (d0 per band, ``prior_dof_of``) each pixel's
     noise is moderated by its own residuals (``moderated_count``), without it every pixel has
-    sigma^2. ``metric_noise``: see ``estimation.estimate_reflectance``.
+    sigma^2. ``metric_noise``: see ``estimation.estimate_reflectance``. ``shift`` (61,): added to
+    every estimate (``adaptation.mean_shift``), then projected onto [0, 1] again for a bounded method.
     """
     rho, count = _combined_moderated(aligned, valid, normal, light, incidence_deg, noise=noise, noise_dof=noise_dof,
                                     min_shading=min_shading)
     # rho keeps its dtype (float32 from a float32 cube): the estimators compute in float64 (local-wiener
     # partly in float32) either way, and a float32 rho gets its float32 result without a float64 copy
     s = estimate_reflectance(rho, H, method=method, prior=prior, noise=noise, count=count, metric_noise=metric_noise)
+    if shift is not None:
+        s = s + np.asarray(shift, dtype=s.dtype).reshape((-1,) + (1,) * (s.ndim - 1))
+        if check_method(method).bounded:
+            np.clip(s, 0.0, 1.0, out=s)
     return s.astype(REFLECTANCE_DTYPE, copy=False)
+
+
+def reflectance_sd_kernel(aligned, valid, normal, light, H, *, covariance, scale=1.0, wavelength_index=slice(None),
+                          incidence_deg=DEFAULT_INCIDENCE_DEG, noise, noise_dof=None, min_shading=MIN_SHADING):
+    """Kernel: observation stack tile -> the sd of its reflectance error (k, y, x) float32.
+
+    ``scale`` times ``adaptation.posterior_sd`` with the prior ``covariance`` and each pixel's noise
+    ``sigma^2 / count`` per band (``count`` as ``reflectance_kernel`` has it), at the wavelengths
+    ``wavelength_index``; NaN where the pixel has no band value.
+    """
+    rho, count = _combined_moderated(aligned, valid, normal, light, incidence_deg, noise=noise, noise_dof=noise_dof,
+                                    min_shading=min_shading)
+    bands, y, x = rho.shape
+    per_band = np.repeat(count.reshape(count.shape[0], -1), bands // count.shape[0], axis=0)
+    with np.errstate(divide="ignore"):
+        variance = np.where(per_band > 0, np.asarray(noise, dtype=np.float64).reshape(-1, 1) / per_band, np.inf)
+    variance = np.where(np.isfinite(rho.reshape(bands, -1)), variance, np.inf).T
+    sd = scale * posterior_sd(H, covariance, variance, wavelength_index)
+    sd[~np.isfinite(variance).any(axis=1)] = np.nan
+    return sd.T.reshape(-1, y, x).astype(np.float32)
 
 
 def _combined_moderated(aligned, valid, normal, light, incidence_deg=DEFAULT_INCIDENCE_DEG, *, noise, noise_dof=None,

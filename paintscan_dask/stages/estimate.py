@@ -3,7 +3,8 @@
 Each task warps its chunk plus the selection's halo from ``raw`` (``warp.warped_window``), selects
 the observations (``kernels.selection``), drops the halo, fits the normals
 (``kernels.photometric_stereo``), estimates the reflectance (``kernels.shading.reflectance_kernel``)
-and its sRGB preview, and writes ``valid``, ``normal``, ``albedo``, ``reflectance`` and ``rgb``
+its sd and its sRGB preview, and writes ``valid``, ``normal``, ``albedo``, ``reflectance``, ``reflectance_sd``
+and ``rgb``
 (with ``store_aligned``, also ``aligned`` and ``saturated``). The observation cube never leaves its
 task. The stages ``warp``, ``select``, ``normals`` and ``reflectance`` compute the same values one
 after the other, storing ``aligned`` in between (``tests/test_estimate.py`` checks that they agree).
@@ -30,7 +31,7 @@ from paintscan_dask.kernels.selection import DEFAULT_METHOD as DEFAULT_SELECTION
 from paintscan_dask.kernels.selection import check_method, estimate_noise, halo_px, select_observations
 from paintscan_dask.kernels.estimation import DEFAULT_METHOD as DEFAULT_ESTIMATOR
 from paintscan_dask.kernels.estimation import check_method as check_estimator, check_noise
-from paintscan_dask.kernels.shading import MIN_SHADING, reflectance_kernel, residual_variances
+from paintscan_dask.kernels.shading import MIN_SHADING, reflectance_kernel, reflectance_sd_kernel, residual_variances
 from paintscan_dask.model.colour import srgb_preview_kernel
 from paintscan_dask.model.conventions import WAVELENGTHS
 from paintscan_dask.model.instrument import response_matrix
@@ -38,6 +39,8 @@ from paintscan_dask.model.priors import Prior, as_prior
 from paintscan_dask.parameters import Flag
 from paintscan_dask.stages import normals as normals_stage, reflectance as reflectance_stage
 from paintscan_dask.stages import select as select_stage, warp as warp_stage
+from paintscan_dask.stages.spectro_points import (SD_WAVELENGTH_INDEX, adapt_to_points, declare_sd, read_points,
+                                                  write_point_products)
 
 PARAMETERS = {
     "chunk": warp_stage.PARAMETERS["chunk"], "kernel": warp_stage.PARAMETERS["kernel"],
@@ -84,14 +87,15 @@ def run(scanset, archive, *, progress=None, chunk: int = warp_stage.DEFAULT_CHUN
         selection: str = DEFAULT_SELECTION, threshold: float | None = None, dark: float = 0.25,
         halo: float | None = 1.0, noise_sample_px: int = 256, albedo_model: str = "per_lamp",
         min_rcond: float = DEFAULT_MIN_RCOND, refine: int = 3, estimator: str = DEFAULT_ESTIMATOR,
-        noise=None, noise_dof=None, min_shading: float = MIN_SHADING) -> None:
+        noise=None, noise_dof=None, min_shading: float = MIN_SHADING, adapt: bool = True) -> None:
     """Stage ``estimate``: ``valid``, ``normal``, ``albedo``, ``reflectance`` and ``rgb`` in one pass.
 
     The parameters are those of the stages it fuses: ``chunk``, ``kernel`` of ``warp``
     (``aligned_dtype`` is warp's ``dtype``, used only with ``store_aligned``); ``selection`` is
     select's ``method``, with its ``threshold``, ``dark``, ``halo`` and ``noise_sample_px``;
     ``albedo_model``, ``min_rcond``, ``refine`` of ``normals``; ``estimator`` is reflectance's
-    ``method``, with its ``noise``, ``noise_dof`` and ``min_shading``.
+    ``method``, with its ``noise``, ``noise_dof``, ``min_shading`` and ``adapt``; it writes
+    ``reflectance_sd`` too.
     """
     check_estimator(estimator)
     painting = _Painting(archive, kernel)
@@ -127,16 +131,29 @@ def run(scanset, archive, *, progress=None, chunk: int = warp_stage.DEFAULT_CHUN
     noise = check_noise(noise, bands)
     noise_dof = reflectance_stage.checked_noise_dof(noise_dof, bands)
     metric_noise = noise / painting.n_dir  # as the reflectance stage: one set of local-wiener cells for all tiles
+    shading = {"incidence_deg": painting.incidence_deg, "noise": noise, "noise_dof": noise_dof,
+               "min_shading": min_shading}
+
+    def estimated(ys, xs, shift=None, sd_scale=1.0):
+        aligned, saturated, valid, stacked = observed(ys, xs)
+        inputs = (aligned, valid, stacked[:3], painting.light, painting.H)
+        estimate = reflectance_kernel(*inputs, method=estimator, prior=painting.prior, metric_noise=metric_noise,
+                                      shift=shift, **shading)
+        sd = reflectance_sd_kernel(*inputs, covariance=painting.prior.covariance, scale=sd_scale,
+                                   wavelength_index=SD_WAVELENGTH_INDEX, **shading)
+        return aligned, saturated, valid, stacked, estimate, sd
+
+    adaptation = adapt_to_points(read_points(archive), lambda ys, xs: estimated(ys, xs)[-2:], shape=(rows, cols),
+                                 H=painting.H, covariance=painting.prior.covariance, noise=noise,
+                                 n_directions=painting.n_dir, adapt=adapt, bounded=check_estimator(estimator).bounded)
+    shift = adaptation.shift if adaptation.adapted else None
 
     def compute(ys, xs):
-        aligned, saturated, valid, stacked = observed(ys, xs)
-        estimate = reflectance_kernel(aligned, valid, stacked[:3], painting.light, painting.H,
-                                      incidence_deg=painting.incidence_deg, method=estimator, prior=painting.prior,
-                                      noise=noise, noise_dof=noise_dof, min_shading=min_shading,
-                                      metric_noise=metric_noise)
+        aligned, saturated, valid, stacked, estimate, sd = estimated(ys, xs, shift, adaptation.sd_scale)
         codes = archive_io.pack_reflectance(estimate)
         out = {"valid": valid, "normal": stacked[:3], "albedo": stacked[3], "reflectance": codes,
-               "rgb": srgb_preview_kernel(archive_io.unpack_reflectance(codes))}  # the preview of what is stored
+               "rgb": srgb_preview_kernel(archive_io.unpack_reflectance(codes)),  # the preview of what is stored
+               "reflectance_sd": archive_io.pack(sd, archive_io.REFLECTANCE_SD_PACKING)}
         if store_aligned:
             out |= {"aligned": aligned.astype(aligned_dtype), "saturated": saturated}
         return out
@@ -144,11 +161,14 @@ def run(scanset, archive, *, progress=None, chunk: int = warp_stage.DEFAULT_CHUN
     spatial = (regular(rows, chunk), regular(cols, chunk))
     _declare(archive, painting, spatial, store_aligned, aligned_dtype, kernel=kernel, selection=selection,
              select_params=select_params, albedo_model=albedo_model,
-             reflectance_attrs=reflectance_stage.reflectance_attrs(estimator, painting.prior, noise, noise_dof))
-    y_axes = {"valid": 2, "normal": 1, "albedo": 0, "reflectance": 1, "rgb": 0}
+             reflectance_attrs=reflectance_stage.reflectance_attrs(
+                 estimator, painting.prior, noise, noise_dof, adaptation.points_used if shift is not None else 0))
+    declare_sd(archive, spatial, adaptation)
+    y_axes = {"valid": 2, "normal": 1, "albedo": 0, "reflectance": 1, "rgb": 0, "reflectance_sd": 1}
     if store_aligned:
         y_axes |= {"aligned": 3, "saturated": 2}
     store_windows(compute, archive, y_axes, spatial, progress=progress)
+    write_point_products(archive, adaptation)
 
 
 def _declare(archive, painting, spatial, store_aligned, aligned_dtype, *, kernel, selection, select_params,

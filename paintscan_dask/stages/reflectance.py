@@ -24,17 +24,20 @@ from paintscan_dask.io.blockstore import store_blocks
 from paintscan_dask.kernels.estimation import (DEFAULT_METHOD, METHODS, check_method, check_noise,
                                                check_response_matrix)
 from paintscan_dask.kernels.shading import (MIN_SHADING, REFLECTANCE_DTYPE, noise_variance_of, prior_dof_of,
-                                            reflectance_kernel, residual_variances)
+                                            reflectance_kernel, reflectance_sd_kernel, residual_variances)
 from paintscan_dask.model.colour import RGB_DTYPE, srgb_preview_kernel
 from paintscan_dask.model.conventions import CHANNELS, DEFAULT_INCIDENCE_DEG, WAVELENGTHS
 from paintscan_dask.model.priors import Prior, as_prior
-from paintscan_dask.parameters import Choice, Number, Numbers
+from paintscan_dask.parameters import Choice, Flag, Number, Numbers
 from paintscan_dask.stages.observations import observations, stored
+from paintscan_dask.stages.spectro_points import (SD_WAVELENGTH_INDEX, adapt_to_points, declare_sd, read_points,
+                                                  write_point_products)
 
 
-def reflectance_attrs(method: str, prior: Prior, noise, noise_dof) -> dict:
+def reflectance_attrs(method: str, prior: Prior, noise, noise_dof, adapted_to_points: int = 0) -> dict:
     """``units``, ``long_name`` and provenance attrs of the archive's ``reflectance`` variable."""
     return {
+        "adapted_to_points": int(adapted_to_points),
         "units": "1",
         "long_name": "spectral reflectance factor",
         "estimator": method,
@@ -156,7 +159,7 @@ def checked_noise_dof(noise_dof, bands: int) -> np.ndarray:
 
 
 def reflectance(aligned, valid, normal, light, H, *, incidence_deg=DEFAULT_INCIDENCE_DEG,
-                method=DEFAULT_METHOD, prior=None, noise=None, noise_dof=None, min_shading=MIN_SHADING):
+                method=DEFAULT_METHOD, prior=None, noise=None, noise_dof=None, min_shading=MIN_SHADING, shift=None):
     """Spectral reflectance (wavelength, y, x) float32 as a lazy dask array (the archive product).
 
     Parameters
@@ -183,6 +186,8 @@ def reflectance(aligned, valid, normal, light, H, *, incidence_deg=DEFAULT_INCID
     noise_dof : float or array_like (L*3,) or None
         d0 of ``moderated_count`` (each pixel's noise moderated by its own residuals); None:
         measured with ``noise_model_dask``; ``inf``: every pixel gets sigma^2.
+    shift : array_like (61,) or None
+        Added to every estimate (``spectro_points.adapt_to_points``).
 
     Returns
     -------
@@ -206,12 +211,32 @@ def reflectance(aligned, valid, normal, light, H, *, incidence_deg=DEFAULT_INCID
     def kernel(a, v, n):
         return reflectance_kernel(a, v[:, :, 0], n[0, 0], light, H, incidence_deg=incidence_deg,
                                   method=method, prior=prior, noise=noise, noise_dof=noise_dof,
-                                  min_shading=min_shading, metric_noise=metric_noise)
+                                  min_shading=min_shading, metric_noise=metric_noise, shift=shift)
 
     name = "reflectance-" + tokenize(aligned, valid, normal, light, H, incidence_deg, method,
-                                     prior.samples, noise, noise_dof, min_shading)
+                                     prior.samples, noise, noise_dof, min_shading, shift)
     return da.map_blocks(kernel, aligned, valid, normal, drop_axis=[0, 1], chunks=((WAVELENGTHS.size,), ych, xch),
                          dtype=REFLECTANCE_DTYPE, name=name, meta=np.empty((0, 0, 0), REFLECTANCE_DTYPE))
+
+
+def reflectance_sd(aligned, valid, normal, light, H, *, covariance, scale=1.0, incidence_deg=DEFAULT_INCIDENCE_DEG,
+                   noise, noise_dof, min_shading=MIN_SHADING):
+    """The sd of the reflectance's error (sd_wavelength, y, x) float32 as a lazy dask array.
+
+    ``shading.reflectance_sd_kernel`` on every chunk, at ``spectro_points.SD_WAVELENGTH_INDEX``;
+    the arguments are those of ``reflectance`` (``noise`` and ``noise_dof`` measured already).
+    """
+    aligned, valid, normal, ych, xch = _stack_inputs(aligned, valid, normal)
+    light = np.asarray(light, dtype=np.float64)
+    k = len(SD_WAVELENGTH_INDEX)
+
+    def kernel(a, v, n):
+        return reflectance_sd_kernel(a, v[:, :, 0], n[0, 0], light, H, covariance=covariance, scale=scale,
+                                     wavelength_index=SD_WAVELENGTH_INDEX, incidence_deg=incidence_deg,
+                                     noise=noise, noise_dof=noise_dof, min_shading=min_shading)
+
+    return da.map_blocks(kernel, aligned, valid, normal, drop_axis=[0, 1], chunks=((k,), ych, xch),
+                         dtype=np.float32, meta=np.empty((0, 0, 0), np.float32))
 
 
 def rgb_preview(reflectance_array):
@@ -234,16 +259,18 @@ def rgb_preview(reflectance_array):
 
 PARAMETERS = {"method": Choice(*METHODS), "noise": Numbers(optional=True, scalar=True),
               "noise_dof": Numbers(optional=True, scalar=True, infinite=True),
-              "min_shading": Number(minimum=0, below=1)}
+              "min_shading": Number(minimum=0, below=1), "adapt": Flag()}
 
 
 def run(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, noise=None,
-        noise_dof=None, min_shading: float = MIN_SHADING) -> None:
-    """Stage ``reflectance``: ``reflectance`` (wavelength, y, x) and its sRGB preview ``rgb`` (y, x, rgb).
+        noise_dof=None, min_shading: float = MIN_SHADING, adapt: bool = True) -> None:
+    """Stage ``reflectance``: ``reflectance`` (wavelength, y, x), its sd ``reflectance_sd`` and sRGB ``rgb``.
 
     The prior is the scan set's ``reflectance_prior`` when it has one, else ``priors.default_prior()``.
     ``noise`` (sigma^2 per band) and ``noise_dof`` (d0; ``inf``: no per-pixel moderation) are
-    measured on the painting unless given (``noise_model_dask``).
+    measured on the painting unless given (``noise_model_dask``). With ``adapt`` the prior's mean
+    moves to the scan set's spectro points (``spectro_points.adapt_to_points``); the sd is
+    calibrated on the points' held-out errors either way.
     """
     check_method(method)
     obs = observations(archive)
@@ -254,10 +281,23 @@ def run(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, noise=
     prior = as_prior(prior)
     noise, noise_dof = noise_or_measured(noise, noise_dof, obs.aligned, obs.valid, normal, obs.light,
                                          obs.incidence_deg, min_shading=min_shading)
-    estimate = reflectance(obs.aligned, obs.valid, normal, obs.light, obs.H, incidence_deg=obs.incidence_deg,
-                           method=method, prior=prior, noise=noise, noise_dof=noise_dof, min_shading=min_shading)
+    noise = check_noise(noise, len(obs.H))
+    inputs = (obs.aligned, obs.valid, normal, obs.light, obs.H)
+    common = {"incidence_deg": obs.incidence_deg, "noise": noise, "noise_dof": noise_dof, "min_shading": min_shading}
+
+    def window(ys, xs):
+        part = tuple(x[..., ys, xs] for x in inputs[:3]) + inputs[3:]
+        return dask.compute(reflectance(*part, method=method, prior=prior, **common),
+                            reflectance_sd(*part, covariance=prior.covariance, **common))
+
+    adaptation = adapt_to_points(read_points(archive), window, shape=obs.aligned.shape[-2:], H=obs.H,
+                                 covariance=prior.covariance, noise=noise, n_directions=obs.aligned.shape[0],
+                                 adapt=adapt, bounded=check_method(method).bounded)
+    estimate = reflectance(*inputs, method=method, prior=prior, shift=adaptation.shift if adaptation.adapted else None,
+                           **common)
     template = xr.Dataset({"reflectance": (("wavelength", "y", "x"), estimate,
-                                           reflectance_attrs(method, prior, noise, noise_dof))})
+                                           reflectance_attrs(method, prior, noise, noise_dof,
+                                                             adaptation.points_used if adaptation.adapted else 0))})
     chunks = archive_io.reflectance_chunks(stored_chunks(estimate.chunks)[1:])
     archive_io.declare(archive, template, {"reflectance": chunks},
                        packing={"reflectance": archive_io.REFLECTANCE_PACKING})
@@ -268,6 +308,12 @@ def run(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, noise=
     preview = rgb_preview(da.map_blocks(archive_io.unpack_reflectance, stored_codes, dtype=np.float32))
     declare_rgb(archive, preview.chunks[:2])
     store_blocks(preview, archive, "rgb", progress=progress)
+
+    sd = reflectance_sd(*inputs, covariance=prior.covariance, scale=adaptation.sd_scale, **common)
+    declare_sd(archive, sd.chunks[1:], adaptation)
+    store_blocks(da.map_blocks(archive_io.pack, sd, archive_io.REFLECTANCE_SD_PACKING, dtype=np.uint8),
+                 archive, "reflectance_sd", progress=progress)
+    write_point_products(archive, adaptation)
 
 
 def declare_rgb(archive, spatial_chunks) -> None:
