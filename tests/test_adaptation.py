@@ -67,7 +67,10 @@ def test_coverage_scale_gives_68_percent():
     errors = rng.normal(0, 3.0 * predicted)
     scale = coverage_scale(errors, predicted)
     assert scale == pytest.approx(3.0, rel=0.05)
-    assert np.mean(np.abs(errors) <= scale * predicted) == pytest.approx(0.6827, abs=0.02)
+    fresh = rng.normal(0, 3.0 * predicted)  # errors the scale was not fitted on
+    assert np.mean(np.abs(fresh) <= scale * predicted) == pytest.approx(0.6827, abs=0.02)
+    heavy = rng.standard_t(2, predicted.shape) * predicted  # not normal: still 68 % of them within
+    assert np.mean(np.abs(heavy) <= coverage_scale(heavy, predicted) * predicted) == pytest.approx(0.6827, abs=0.01)
 
 
 # ---- the archive of a run -------------------------------------------------------------------
@@ -150,3 +153,39 @@ def test_accessor_spectrum_sd(archive):
     pixel = archive.reflectance_sd.isel(y=row, x=col).values
     assert sd.sel(wavelength=500).item() == pytest.approx(pixel[4], rel=1e-6)
     assert sd.sel(wavelength=510).item() == pytest.approx(0.6 * pixel[4] + 0.4 * pixel[5], rel=1e-6)
+
+
+def test_adapt_to_points_recovers_a_common_bias(H):
+    from paintscan_dask.stages.spectro_points import SD_WAVELENGTH_INDEX, SpectroPoints, adapt_to_points
+
+    rng = np.random.default_rng(4)
+    prior = default_prior()
+    measured = prior.samples[rng.choice(len(prior), 9, replace=False)]
+    pitch = 0.1
+    xy = np.column_stack([np.arange(9) * 2.0 + 1.0, np.full(9, 3.0)])  # one point every 20 px
+    points = SpectroPoints(xy, measured, 0.15, pitch)
+    projector = null_space_projector(H, prior.covariance, np.full(6, 1e-4 / 8))
+    bias = projector @ (0.03 * np.linspace(-1, 1, 61) ** 3)  # what the prior gets wrong where the bands are blind
+    sd = np.full(len(SD_WAVELENGTH_INDEX), 0.01)
+
+    def window(ys, xs):
+        i = int(round(xs.start * pitch / 2.0))  # the point whose disc this window holds
+        h, w = ys.stop - ys.start, xs.stop - xs.start
+        noise = rng.normal(0, 0.0005, 61)
+        return (np.broadcast_to((measured[i] - bias + noise)[:, None, None], (61, h, w)),
+                np.broadcast_to(sd[:, None, None], (len(sd), h, w)))
+
+    kwargs = {"shape": (60, 200), "H": H, "covariance": prior.covariance, "noise": np.full(6, 1e-4),
+              "n_directions": 8, "bounded": False}
+    adapted = adapt_to_points(points, window, adapt=True, **kwargs)
+    np.testing.assert_allclose(adapted.shift, projector @ bias, atol=0.003)
+    assert adapted.points_used == 9 and adapted.adapted
+    # each held-out estimate moves by the others' shift, which removes the bias
+    np.testing.assert_allclose(adapted.held_out, measured - bias + projector @ bias, atol=0.003)
+    assert np.sqrt(((adapted.held_out - measured) ** 2).mean()) < 0.2 * np.sqrt((bias ** 2).mean())
+    plain = adapt_to_points(points, window, adapt=False, **kwargs)
+    assert not plain.adapted and np.all(plain.shift == 0)
+    assert plain.sd_scale > adapted.sd_scale  # the library estimate's errors are larger
+    assert adapt_to_points(None, window, adapt=True, **kwargs).points_used == 0
+    off = SpectroPoints(xy + 100.0, measured, 0.15, pitch)  # every point off the painting
+    assert not adapt_to_points(off, window, adapt=True, **kwargs).adapted

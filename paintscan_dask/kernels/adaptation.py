@@ -13,13 +13,14 @@ point is scored by an estimate that did not use it.
 ``posterior_sd`` is the standard deviation per wavelength of the error of a Wiener estimate with
 the prior's covariance and a pixel's own noise: the diagonal of ``S - S H^T (H S H^T + N)^-1 H S``
 (Eq. 6's error covariance). ``coverage_scale`` calibrates it on the points' leave-one-out errors:
-the factor that makes their median |error| / sd that of a normal distribution (0.674), so that
-+-1 sd holds about 68 % of the errors.
+the factor that puts 68.3 % of them (the share a normal distribution has within +-1 sd) within
++-1 sd, whatever their distribution (a split-conformal quantile; Vovk et al. 2005).
 
 References
 ----------
 Morris, C. N. (1983), "Parametric empirical Bayes inference: theory and applications",
 J. Am. Stat. Assoc. 78, 47-55.
+Vovk, V., Gammerman, A., Shafer, G. (2005), "Algorithmic learning in a random world", Springer.
 """
 
 from __future__ import annotations
@@ -30,8 +31,8 @@ from paintscan_dask.errors import PaintscanError
 
 MIN_ADAPT_POINTS = 3
 """Points needed to shift the prior: each point's leave-one-out shift is the median of at least two others."""
-NORMAL_MEDIAN_ABS = 0.6744897501960817
-"""Median of |z| for a standard normal z (the 75th percentile)."""
+ONE_SD_SHARE = 0.6826894921370859
+"""Share of a normal distribution within +-1 sd: the coverage ``coverage_scale`` calibrates to."""
 _MISSING_BAND_VARIANCE = 1e12  # a band a pixel did not observe: its noise variance, so that it carries no weight
 _SD_BLOCK = 16384  # pixels per batch of posterior_sd (its temporaries: ~1 kB per pixel)
 
@@ -97,9 +98,10 @@ def posterior_sd(H, covariance, noise_rows, wavelength_index=slice(None)) -> np.
 
 
 def coverage_scale(errors, sd) -> float:
-    """The factor on ``sd`` that makes ``median(|errors| / sd)`` that of a standard normal (0.674).
+    """The factor on ``sd`` that puts ``ONE_SD_SHARE`` of the held-out ``errors`` within +-1 sd.
 
     ``errors`` and ``sd`` (n, k): held-out errors and their predicted sd; NaN entries are left out.
+    The ``ONE_SD_SHARE`` quantile of ``|errors| / sd``.
 
     >>> rng = np.random.default_rng(0)
     >>> round(coverage_scale(rng.normal(0, 2.0, (4000, 1)), np.ones((4000, 1))), 1)
@@ -109,4 +111,4 @@ def coverage_scale(errors, sd) -> float:
     z = z[np.isfinite(z)]
     if not len(z):
         raise PaintscanError("coverage_scale: no finite error with a positive sd")
-    return float(np.median(z) / NORMAL_MEDIAN_ABS)
+    return float(np.quantile(z, ONE_SD_SHARE))
