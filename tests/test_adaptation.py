@@ -85,7 +85,7 @@ def test_archive_has_sd_and_held_out_points(archive):
     sd = archive.reflectance_sd
     assert sd.dims == ("sd_wavelength", "y", "x")
     assert sd.sd_wavelength.values.tolist() == list(range(400, 701, 25))
-    assert sd.encoding["dtype"] == np.uint8
+    assert sd.dtype == np.float16
     values = sd.values
     painting = np.isfinite(archive.reflectance.isel(wavelength=30).values)
     assert np.all(np.isfinite(values[:, painting]))

@@ -58,36 +58,28 @@ def reflectance_chunks(spatial) -> tuple[int, int, int]:
     return (REFLECTANCE_WAVELENGTHS_PER_CHUNK, *(int(n) for n in spatial))
 
 
-REFLECTANCE_SD_PACKING = {"dtype": "uint8", "scale_factor": 0.002, "add_offset": 0.0, "_FillValue": 255}
-"""How ``reflectance_sd`` is stored: CF-packed uint8, codes 0..254 cover [0, 0.508] (larger sd are
-clipped), 255 is NaN; the rounding is at most 0.001, against sd of 0.003-0.05 (docs/accuracy.md)."""
+REFLECTANCE_SD_DTYPE = np.float16
+"""How ``reflectance_sd`` is stored: float16, a relative rounding of at most 2^-11 (0.05 %) over sd
+from 0.001 to 0.3 (a scaled uint8 rounded the median sd at 550 nm, 0.002, by half of itself)."""
 REFLECTANCE_SD_WAVELENGTHS = np.arange(400.0, 701.0, 25.0)
 """Wavelengths (nm) at which ``reflectance_sd`` is stored: it varies slowly with wavelength, so 13 of
-the 61 (``xarray``'s ``interp`` gives the rest), 13 bytes per pixel."""
-
-
-def pack(values, packing=REFLECTANCE_PACKING) -> np.ndarray:
-    """Values -> their stored codes under a CF ``packing`` (default ``REFLECTANCE_PACKING``); NaN -> fill."""
-    values = np.asarray(values, dtype=np.float64)
-    codes = np.clip(np.round((values - packing["add_offset"]) / packing["scale_factor"]), 0, packing["_FillValue"] - 1)
-    return np.where(np.isnan(values), packing["_FillValue"], codes).astype(packing["dtype"])
-
-
-def unpack(codes, packing=REFLECTANCE_PACKING) -> np.ndarray:
-    """Stored codes -> values float32, NaN for the fill code; exactly what xarray decodes."""
-    codes = np.asarray(codes)
-    values = codes.astype(np.float32) * np.float32(packing["scale_factor"]) + np.float32(packing["add_offset"])
-    return np.where(codes == packing["_FillValue"], np.float32(np.nan), values)
+the 61 (``xarray``'s ``interp`` gives the rest), 26 bytes per pixel."""
 
 
 def pack_reflectance(values) -> np.ndarray:
     """Reflectance values -> their stored uint16 codes (``REFLECTANCE_PACKING``)."""
-    return pack(values, REFLECTANCE_PACKING)
+    p = REFLECTANCE_PACKING
+    values = np.asarray(values, dtype=np.float64)
+    codes = np.clip(np.round((values - p["add_offset"]) / p["scale_factor"]), 0, p["_FillValue"] - 1)
+    return np.where(np.isnan(values), p["_FillValue"], codes).astype(np.uint16)
 
 
 def unpack_reflectance(codes) -> np.ndarray:
     """Stored uint16 codes -> reflectance float32, NaN for the fill code; exactly what xarray decodes."""
-    return unpack(codes, REFLECTANCE_PACKING)
+    p = REFLECTANCE_PACKING
+    codes = np.asarray(codes)
+    values = codes.astype(np.float32) * np.float32(p["scale_factor"]) + np.float32(p["add_offset"])
+    return np.where(codes == p["_FillValue"], np.float32(np.nan), values)
 
 
 def declare(archive, template: xr.Dataset, chunks: dict[str, tuple], packing: dict | None = None) -> None:

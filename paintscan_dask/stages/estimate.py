@@ -153,7 +153,7 @@ def run(scanset, archive, *, progress=None, chunk: int = warp_stage.DEFAULT_CHUN
         codes = archive_io.pack_reflectance(estimate)
         out = {"valid": valid, "normal": stacked[:3], "albedo": stacked[3], "reflectance": codes,
                "rgb": srgb_preview_kernel(archive_io.unpack_reflectance(codes)),  # the preview of what is stored
-               "reflectance_sd": archive_io.pack(sd, archive_io.REFLECTANCE_SD_PACKING)}
+               "reflectance_sd": sd.astype(archive_io.REFLECTANCE_SD_DTYPE)}
         if store_aligned:
             out |= {"aligned": aligned.astype(aligned_dtype), "saturated": saturated}
         return out

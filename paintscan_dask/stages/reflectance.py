@@ -311,8 +311,7 @@ def run(scanset, archive, *, progress=None, method: str = DEFAULT_METHOD, noise=
 
     sd = reflectance_sd(*inputs, covariance=prior.covariance, scale=adaptation.sd_scale, **common)
     declare_sd(archive, sd.chunks[1:], adaptation)
-    store_blocks(da.map_blocks(archive_io.pack, sd, archive_io.REFLECTANCE_SD_PACKING, dtype=np.uint8),
-                 archive, "reflectance_sd", progress=progress)
+    store_blocks(sd.astype(archive_io.REFLECTANCE_SD_DTYPE), archive, "reflectance_sd", progress=progress)
     write_point_products(archive, adaptation)
 
 

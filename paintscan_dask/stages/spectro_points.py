@@ -127,18 +127,18 @@ def sd_attrs(adaptation: PointAdaptation) -> dict:
 
 
 def declare_sd(archive, spatial_chunks, adaptation: PointAdaptation) -> None:
-    """Declare ``reflectance_sd`` (sd_wavelength, y, x), CF-packed uint8 (``REFLECTANCE_SD_PACKING``)."""
+    """Declare ``reflectance_sd`` (sd_wavelength, y, x) of dtype ``archive.REFLECTANCE_SD_DTYPE``."""
     shape = tuple(sum(c) for c in spatial_chunks)
     k = len(SD_WAVELENGTH_INDEX)
     template = xr.Dataset(
         {"reflectance_sd": (("sd_wavelength", "y", "x"),
-                            da.zeros((k,) + shape, dtype=np.float32, chunks=((k,),) + tuple(spatial_chunks)),
+                            da.zeros((k,) + shape, dtype=archive_io.REFLECTANCE_SD_DTYPE,
+                                     chunks=((k,),) + tuple(spatial_chunks)),
                             sd_attrs(adaptation))},
         coords={"sd_wavelength": ("sd_wavelength", archive_io.REFLECTANCE_SD_WAVELENGTHS,
                                   {"units": "nm", "long_name": "wavelength of reflectance_sd"})})
     chunks = (k,) + tuple(int(c[0]) for c in spatial_chunks)
-    archive_io.declare(archive, template, {"reflectance_sd": chunks},
-                       packing={"reflectance_sd": archive_io.REFLECTANCE_SD_PACKING})
+    archive_io.declare(archive, template, {"reflectance_sd": chunks})
 
 
 def write_point_products(archive, adaptation: PointAdaptation) -> None:
