@@ -58,6 +58,14 @@ def reflectance_chunks(spatial) -> tuple[int, int, int]:
     return (REFLECTANCE_WAVELENGTHS_PER_CHUNK, *(int(n) for n in spatial))
 
 
+REFLECTANCE_SD_DTYPE = np.float16
+"""How ``reflectance_sd`` is stored: float16, a relative rounding of at most 2^-11 (0.05 %) over sd
+from 0.001 to 0.3 (a scaled uint8 rounded the median sd at 550 nm, 0.002, by half of itself)."""
+REFLECTANCE_SD_WAVELENGTHS = np.arange(400.0, 701.0, 25.0)
+"""Wavelengths (nm) at which ``reflectance_sd`` is stored: it varies slowly with wavelength, so 13 of
+the 61 (``xarray``'s ``interp`` gives the rest), 26 bytes per pixel."""
+
+
 def pack_reflectance(values) -> np.ndarray:
     """Reflectance values -> their stored uint16 codes (``REFLECTANCE_PACKING``)."""
     p = REFLECTANCE_PACKING
