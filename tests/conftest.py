@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import fcntl
+import json
+import os
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -89,6 +93,19 @@ def scanset_dir(tmp_path):
     return root
 
 
+def pytest_collection_modifyitems(config, items):
+    """The units of work of pytest-xdist (``--dist=loadgroup`` in pyproject.toml): the tests of a file that
+    use a fixture of module, class or package scope are one group, on one worker, so that the fixture is
+    made once; every other test is a unit of its own, so the slow ones (whole runs of the pipeline) spread
+    over the workers instead of queuing behind the rest of their file."""
+    for item in items:
+        if item.get_closest_marker("xdist_group"):
+            continue
+        scopes = {definitions[-1].scope for definitions in item._fixtureinfo.name2fixturedefs.values()}
+        if scopes & {"module", "class", "package"}:
+            item.add_marker(pytest.mark.xdist_group(Path(item.nodeid.split("::")[0]).stem))
+
+
 # ---- one simulated painting and its uninterrupted full-resolution run, shared by the whole-run tests ----
 PAINTING_SHAPE = (263, 300)
 PAINTING_SEED = 11
@@ -114,12 +131,31 @@ class FullRun:
 
 @pytest.fixture(scope="session")
 def full_run(tmp_path_factory) -> FullRun:
-    """A simulated 263 x 300 px painting and the archive of `paintscan run` (default workflow, threads) on it."""
+    """A simulated 263 x 300 px painting and the archive of `paintscan run` (default workflow, threads) on it.
+
+    One per test session, also with worker processes (pytest-xdist): the first worker to need it makes it
+    in the session's common temporary folder while holding a lock (fcntl) that the other workers wait on,
+    and they all read the same files (a run per worker cost each of them the run's time again)."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return _make_full_run(tmp_path_factory.mktemp("full_run"))
+    shared = tmp_path_factory.getbasetemp().parent / "full_run"
+    shared.mkdir(exist_ok=True)
+    record = shared / "run.json"
+    with open(shared / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, also if this worker dies
+        if not record.is_file():
+            made = _make_full_run(Path(tempfile.mkdtemp(dir=shared)))  # a failed attempt's folder stays aside
+            record.write_text(json.dumps({"scanset": str(made.scanset), "archive": str(made.archive),
+                                          "seconds": made.seconds}))
+    fields = json.loads(record.read_text())
+    return FullRun(Path(fields["scanset"]), Path(fields["archive"]), fields["seconds"])
+
+
+def _make_full_run(folder: Path) -> FullRun:
     from paintscan_dask.simulate import simulate_scanset
 
-    scanset = simulate_scanset(tmp_path_factory.mktemp("painting") / "scanset", size=PAINTING_SHAPE,
-                               seed=PAINTING_SEED)
-    archive = tmp_path_factory.mktemp("full") / "archive.zarr"
+    scanset = simulate_scanset(folder / "scanset", size=PAINTING_SHAPE, seed=PAINTING_SEED)
+    archive = folder / "archive.zarr"
     run = FullRun(scanset, archive, 0.0)
     start = time.monotonic()
     subprocess.run(run.command(archive), check=True)

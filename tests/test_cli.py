@@ -27,7 +27,7 @@ def test_every_command_has_help(command):
 
 
 def test_demo_writes_a_complete_archive_and_says_where(tmp_path):
-    result = paintscan("demo", str(tmp_path / "demo"), "--size", "333")
+    result = paintscan("demo", str(tmp_path / "demo"), "--size", "263")
     assert result.returncode == 0, result.stderr
     archive = tmp_path / "demo" / "archive.zarr"
     assert str(archive) in result.stderr

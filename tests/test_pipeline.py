@@ -96,8 +96,10 @@ def test_paintscan_run_on_a_local_cluster_serves_its_dashboard_during_the_run(tm
             log.append(lines.get())
             found = re.search(r"dashboard: (http://127\.0\.0\.1:[1-9]\d*/status)", log[-1])
             url = url or (found and found.group(1))
-        if url and len(answers) < 4:
-            for path in ("/health", "/status"):
+        if url:
+            # each path until it has answered while the run goes on (the status page takes seconds to render
+            # on a loaded machine: four answers of /health alone used to end the polling)
+            for path in {"/health", "/status"} - {reply[0] for reply in answers}:
                 try:
                     with urllib.request.urlopen(url.replace("/status", path), timeout=5) as answer:
                         reply = (path, answer.status, answer.read()[:10])

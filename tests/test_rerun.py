@@ -110,13 +110,15 @@ def test_a_changed_parameter_reruns_that_stage_and_what_reads_it_and_changing_it
 
 
 def test_from_reruns_a_stage_and_every_later_one(full_run, tmp_path):
+    """From height, the cheapest stage that has a later one: that a rerun estimate writes the archive of the
+    uninterrupted run again is checked by the test above."""
     archive = _copy(full_run, tmp_path)
     first = _records(archive)
-    result = _run(full_run, archive, "--from", "estimate", quiet=False)
+    result = _run(full_run, archive, "--from", "height", quiet=False)
     assert result.returncode == 0, result.stderr
-    assert "estimate: --from estimate; rerunning it" in result.stderr
+    assert "height: --from height; rerunning it" in result.stderr
     second = _records(archive)
-    assert {s for s in second if second[s]["started"] != first[s]["started"]} == {"estimate", "height", "pyramids"}
+    assert {s for s in second if second[s]["started"] != first[s]["started"]} == {"height", "pyramids"}
     assert_same_archive(full_run.archive, archive)
     result = _run(full_run, archive, "--from", "teleport")
     assert result.returncode == 2 and "--from teleport: not a stage of workflow archive" in _one_line(result.stderr)

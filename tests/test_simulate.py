@@ -268,9 +268,14 @@ def test_white_paper_and_falloff(same):
     assert 0.75 < edge / centre < 0.9
 
 
-def test_deterministic_per_seed(tmp_path):
-    # 144 = 2 * 64 + 16: the last row and column of tiles are partial
-    a = simulate_scanset(tmp_path / "a", size=144, seed=5, tile=64)
+@pytest.fixture(scope="module")
+def tiled(tmp_path_factory):
+    """144 = 2 * 64 + 16: the last row and column of tiles are partial."""
+    return simulate_scanset(tmp_path_factory.mktemp("tiled"), size=144, seed=5, tile=64)
+
+
+def test_deterministic_per_seed(tiled, tmp_path):
+    a = tiled
     b = simulate_scanset(tmp_path / "b", size=144, seed=5, tile=64)
     c = simulate_scanset(tmp_path / "c", size=144, seed=6, tile=64)
     for name in ["scans/d045_blue.tif", "white/white.tif", "measurements/laser.csv"]:
@@ -281,12 +286,11 @@ def test_deterministic_per_seed(tmp_path):
     assert not np.isnan(truth(a).height.values).any()  # every chunk written
 
 
-def test_truth_does_not_depend_on_tiling(tmp_path):
+def test_truth_does_not_depend_on_tiling(tiled, tmp_path):
     # one tile against 3 x 3 tiles: the halo carries normals and shadows across tile borders
     whole = truth(simulate_scanset(tmp_path / "whole", size=144, seed=5, tile=144))
-    tiled = truth(simulate_scanset(tmp_path / "tiled", size=144, seed=5, tile=64))
     for name in ["height", "normal", "paint", "shadow", "highlight"]:
-        np.testing.assert_array_equal(whole[name].values, tiled[name].values, err_msg=name)
+        np.testing.assert_array_equal(whole[name].values, truth(tiled)[name].values, err_msg=name)
 
 
 def test_bad_arguments_are_refused(tmp_path):
