@@ -98,6 +98,8 @@ def pytest_collection_modifyitems(config, items):
     use a fixture of module, class or package scope are one group, on one worker, so that the fixture is
     made once; every other test is a unit of its own, so the slow ones (whole runs of the pipeline) spread
     over the workers instead of queuing behind the rest of their file."""
+    if not config.pluginmanager.hasplugin("xdist"):  # run without it (-p no:xdist): no groups to form
+        return
     for item in items:
         if item.get_closest_marker("xdist_group"):
             continue
