@@ -189,3 +189,29 @@ def test_adapt_to_points_recovers_a_common_bias(H):
     assert adapt_to_points(None, window, adapt=True, **kwargs).points_used == 0
     off = SpectroPoints(xy + 100.0, measured, 0.15, pitch)  # every point off the painting
     assert not adapt_to_points(off, window, adapt=True, **kwargs).adapted
+
+
+def test_one_fit_for_reflectance_and_sd(H):
+    from paintscan_dask.kernels.shading import reflectance_and_sd_kernel, reflectance_kernel, reflectance_sd_kernel
+
+    rng = np.random.default_rng(5)
+    d, lamps, rows, cols = 4, 2, 5, 7
+    az = np.deg2rad(np.arange(d) * 90.0)
+    light = np.zeros((d, lamps, 3))
+    light[..., 0], light[..., 1] = np.sin(np.pi / 4) * np.cos(az)[:, None], np.sin(np.pi / 4) * np.sin(az)[:, None]
+    light[..., 2] = np.cos(np.pi / 4)
+    aligned = rng.uniform(0.2, 0.8, (d, lamps, 3, rows, cols)).astype(np.float32)
+    valid = np.ones((d, lamps, rows, cols), bool)
+    valid[1:, 1, 0, 0] = False  # a pixel with one direction of lamp 2
+    normal = np.zeros((3, rows, cols))
+    normal[2] = 1.0
+    Hb = np.vstack([H[:3], H[3:]])
+    common = {"noise": np.full(6, 1e-4), "noise_dof": np.full(6, 3.0)}
+    prior = default_prior()
+    s, sd = reflectance_and_sd_kernel(aligned, valid, normal, light, Hb, covariance=prior.covariance,
+                                      scale=0.5, shift=np.full(61, 0.01), **common)
+    np.testing.assert_array_equal(s, reflectance_kernel(aligned, valid, normal, light, Hb, shift=np.full(61, 0.01),
+                                                        **common))
+    np.testing.assert_array_equal(sd, reflectance_sd_kernel(aligned, valid, normal, light, Hb,
+                                                            covariance=prior.covariance, scale=0.5, **common))
+    assert sd.shape == (61, rows, cols) and np.all(np.isfinite(sd))

@@ -301,14 +301,7 @@ def reflectance_kernel(aligned, valid, normal, light, H, *, incidence_deg=DEFAUL
     """
     rho, count = _combined_moderated(aligned, valid, normal, light, incidence_deg, noise=noise, noise_dof=noise_dof,
                                     min_shading=min_shading)
-    # rho keeps its dtype (float32 from a float32 cube): the estimators compute in float64 (local-wiener
-    # partly in float32) either way, and a float32 rho gets its float32 result without a float64 copy
-    s = estimate_reflectance(rho, H, method=method, prior=prior, noise=noise, count=count, metric_noise=metric_noise)
-    if shift is not None:
-        s = s + np.asarray(shift, dtype=s.dtype).reshape((-1,) + (1,) * (s.ndim - 1))
-        if check_method(method).bounded:
-            np.clip(s, 0.0, 1.0, out=s)
-    return s.astype(REFLECTANCE_DTYPE, copy=False)
+    return _estimate(rho, count, H, method=method, prior=prior, noise=noise, metric_noise=metric_noise, shift=shift)
 
 
 def reflectance_sd_kernel(aligned, valid, normal, light, H, *, covariance, scale=1.0, wavelength_index=slice(None),
@@ -321,6 +314,32 @@ def reflectance_sd_kernel(aligned, valid, normal, light, H, *, covariance, scale
     """
     rho, count = _combined_moderated(aligned, valid, normal, light, incidence_deg, noise=noise, noise_dof=noise_dof,
                                     min_shading=min_shading)
+    return _error_sd(rho, count, H, noise, covariance, scale, wavelength_index)
+
+
+def reflectance_and_sd_kernel(aligned, valid, normal, light, H, *, covariance, scale=1.0,
+                              wavelength_index=slice(None), incidence_deg=DEFAULT_INCIDENCE_DEG, method=DEFAULT_METHOD,
+                              prior=None, noise, noise_dof=None, min_shading=MIN_SHADING, metric_noise=None,
+                              shift=None):
+    """``reflectance_kernel`` and ``reflectance_sd_kernel`` of one tile from one shading fit."""
+    rho, count = _combined_moderated(aligned, valid, normal, light, incidence_deg, noise=noise, noise_dof=noise_dof,
+                                    min_shading=min_shading)
+    return (_estimate(rho, count, H, method=method, prior=prior, noise=noise, metric_noise=metric_noise, shift=shift),
+            _error_sd(rho, count, H, noise, covariance, scale, wavelength_index))
+
+
+def _estimate(rho, count, H, *, method, prior, noise, metric_noise, shift):
+    # rho keeps its dtype (float32 from a float32 cube): the estimators compute in float64 (local-wiener
+    # partly in float32) either way, and a float32 rho gets its float32 result without a float64 copy
+    s = estimate_reflectance(rho, H, method=method, prior=prior, noise=noise, count=count, metric_noise=metric_noise)
+    if shift is not None:
+        s = s + np.asarray(shift, dtype=s.dtype).reshape((-1,) + (1,) * (s.ndim - 1))
+        if check_method(method).bounded:
+            np.clip(s, 0.0, 1.0, out=s)
+    return s.astype(REFLECTANCE_DTYPE, copy=False)
+
+
+def _error_sd(rho, count, H, noise, covariance, scale, wavelength_index):
     bands, y, x = rho.shape
     per_band = np.repeat(count.reshape(count.shape[0], -1), bands // count.shape[0], axis=0)
     with np.errstate(divide="ignore"):

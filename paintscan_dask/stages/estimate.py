@@ -2,10 +2,10 @@
 
 Each task warps its chunk plus the selection's halo from ``raw`` (``warp.warped_window``), selects
 the observations (``kernels.selection``), drops the halo, fits the normals
-(``kernels.photometric_stereo``), estimates the reflectance (``kernels.shading.reflectance_kernel``)
-its sd and its sRGB preview, and writes ``valid``, ``normal``, ``albedo``, ``reflectance``, ``reflectance_sd``
-and ``rgb``
-(with ``store_aligned``, also ``aligned`` and ``saturated``). The observation cube never leaves its
+(``kernels.photometric_stereo``), estimates the reflectance and its sd from one shading fit
+(``kernels.shading.reflectance_and_sd_kernel``) and the sRGB preview, and writes ``valid``, ``normal``,
+``albedo``, ``reflectance``, ``reflectance_sd`` and ``rgb`` (with ``store_aligned``, also ``aligned``
+and ``saturated``). The observation cube never leaves its
 task. The stages ``warp``, ``select``, ``normals`` and ``reflectance`` compute the same values one
 after the other, storing ``aligned`` in between (``tests/test_estimate.py`` checks that they agree).
 
@@ -31,7 +31,7 @@ from paintscan_dask.kernels.selection import DEFAULT_METHOD as DEFAULT_SELECTION
 from paintscan_dask.kernels.selection import check_method, estimate_noise, halo_px, select_observations
 from paintscan_dask.kernels.estimation import DEFAULT_METHOD as DEFAULT_ESTIMATOR
 from paintscan_dask.kernels.estimation import check_method as check_estimator, check_noise
-from paintscan_dask.kernels.shading import MIN_SHADING, reflectance_kernel, reflectance_sd_kernel, residual_variances
+from paintscan_dask.kernels.shading import MIN_SHADING, reflectance_and_sd_kernel, residual_variances
 from paintscan_dask.model.colour import srgb_preview_kernel
 from paintscan_dask.model.conventions import WAVELENGTHS
 from paintscan_dask.model.instrument import response_matrix
@@ -136,11 +136,10 @@ def run(scanset, archive, *, progress=None, chunk: int = warp_stage.DEFAULT_CHUN
 
     def estimated(ys, xs, shift=None, sd_scale=1.0):
         aligned, saturated, valid, stacked = observed(ys, xs)
-        inputs = (aligned, valid, stacked[:3], painting.light, painting.H)
-        estimate = reflectance_kernel(*inputs, method=estimator, prior=painting.prior, metric_noise=metric_noise,
-                                      shift=shift, **shading)
-        sd = reflectance_sd_kernel(*inputs, covariance=painting.prior.covariance, scale=sd_scale,
-                                   wavelength_index=SD_WAVELENGTH_INDEX, **shading)
+        estimate, sd = reflectance_and_sd_kernel(
+            aligned, valid, stacked[:3], painting.light, painting.H, covariance=painting.prior.covariance,
+            scale=sd_scale, wavelength_index=SD_WAVELENGTH_INDEX, method=estimator, prior=painting.prior,
+            metric_noise=metric_noise, shift=shift, **shading)
         return aligned, saturated, valid, stacked, estimate, sd
 
     adaptation = adapt_to_points(read_points(archive), lambda ys, xs: estimated(ys, xs)[-2:], shape=(rows, cols),
