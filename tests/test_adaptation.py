@@ -5,8 +5,8 @@ import pytest
 import xarray as xr
 
 from paintscan_dask.errors import PaintscanError
-from paintscan_dask.kernels.adaptation import (coverage_scale, leave_one_out_shifts, mean_shift, null_space_projector,
-                                               posterior_sd)
+from paintscan_dask.kernels.adaptation import (_posterior_sd_numpy, coverage_scale, leave_one_out_shifts, mean_shift,
+                                               null_space_projector, posterior_sd)
 from paintscan_dask.model.priors import default_prior
 
 
@@ -55,6 +55,9 @@ def test_posterior_sd_against_the_full_covariance(H):
         post = S - S @ Ho.T @ np.linalg.solve(Ho @ S @ Ho.T + np.diag(n[observed]), Ho @ S)
         np.testing.assert_allclose(row, np.sqrt(np.maximum(np.diag(post), 0)), rtol=1e-5, atol=1e-7)
     assert np.all(sd[0] <= sd[1] + 1e-12)  # less noise, smaller sd
+    many = np.random.default_rng(6).uniform(1e-5, 1e-2, (300, 6))
+    many[::7, 3:] = np.inf
+    np.testing.assert_allclose(posterior_sd(H, S, many), _posterior_sd_numpy(H, S, many), rtol=1e-6, atol=1e-9)
     prior_sd = np.sqrt(np.diag(S))
     np.testing.assert_allclose(posterior_sd(H, S, np.full((1, 6), np.inf))[0], prior_sd, rtol=1e-6)
     # the bands see 450-650 nm: the sd there is far below the ends'

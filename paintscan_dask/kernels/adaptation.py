@@ -25,6 +25,7 @@ Vovk, V., Gammerman, A., Shafer, G. (2005), "Algorithmic learning in a random wo
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from paintscan_dask.errors import PaintscanError
@@ -34,7 +35,7 @@ MIN_ADAPT_POINTS = 3
 ONE_SD_SHARE = 0.6826894921370859
 """Share of a normal distribution within +-1 sd: the coverage ``coverage_scale`` calibrates to."""
 _MISSING_BAND_VARIANCE = 1e12  # a band a pixel did not observe: its noise variance, so that it carries no weight
-_SD_BLOCK = 16384  # pixels per batch of posterior_sd (its temporaries: ~1 kB per pixel)
+_SD_BLOCK = 16384  # pixels per batch of _posterior_sd_numpy (its temporaries: ~1 kB per pixel)
 
 
 def null_space_projector(H, covariance, noise) -> np.ndarray:
@@ -80,21 +81,55 @@ def posterior_sd(H, covariance, noise_rows, wavelength_index=slice(None)) -> np.
     ``sqrt(diag(S - S H^T (H S H^T + N_p)^-1 H S))`` with S the prior's covariance (61, 61) and
     ``N_p = diag(noise_rows[p])`` (P, B) the variance of pixel p's band values; an infinite or NaN
     variance is a band the pixel did not observe. Rows with no observed band give the prior's sd.
+    Compiled (numba, one Cholesky factorisation per pixel); ``_posterior_sd_numpy`` is its reference.
     """
+    G, HSH, prior_var, noise_rows = _sd_inputs(H, covariance, noise_rows, wavelength_index)
+    out = np.empty((len(noise_rows), len(prior_var)))
+    _posterior_sd_rows(np.ascontiguousarray(G), HSH, prior_var, np.ascontiguousarray(noise_rows), out)
+    return out
+
+
+def _sd_inputs(H, covariance, noise_rows, wavelength_index):
     H = np.asarray(H, dtype=np.float64)
     S = np.asarray(covariance, dtype=np.float64)
     noise_rows = np.asarray(noise_rows, dtype=np.float64)
     noise_rows = np.where(np.isfinite(noise_rows), noise_rows, _MISSING_BAND_VARIANCE)
-    G = H @ S[:, wavelength_index]  # (B, k)
-    HSH = H @ S @ H.T
-    prior_var = np.diag(S)[wavelength_index]
+    return H @ S[:, wavelength_index], H @ S @ H.T, np.diag(S)[wavelength_index].copy(), noise_rows
+
+
+def _posterior_sd_numpy(H, covariance, noise_rows, wavelength_index=slice(None)) -> np.ndarray:
+    """``posterior_sd`` with NumPy's batched solve, in blocks of ``_SD_BLOCK`` pixels (the reference)."""
+    G, HSH, prior_var, noise_rows = _sd_inputs(H, covariance, noise_rows, wavelength_index)
     out = np.empty((len(noise_rows), len(prior_var)))
-    eye = np.eye(len(H))
+    eye = np.eye(len(HSH))
     for start in range(0, len(noise_rows), _SD_BLOCK):
         n = noise_rows[start:start + _SD_BLOCK]
         X = np.linalg.solve(HSH[None] + n[:, :, None] * eye[None], np.broadcast_to(G, (len(n),) + G.shape))
         out[start:start + _SD_BLOCK] = prior_var - np.einsum("bk,pbk->pk", G, X)
     return np.sqrt(np.maximum(out, 0.0))
+
+
+@numba.njit(nogil=True, cache=True)
+def _posterior_sd_rows(G, HSH, prior_var, noise_rows, out):
+    b, k = G.shape
+    L = np.empty((b, b))
+    y = np.empty(b)
+    for p in range(noise_rows.shape[0]):
+        for i in range(b):  # Cholesky of HSH + diag(noise): L L^T
+            for j in range(i + 1):
+                acc = HSH[i, j] + (noise_rows[p, i] if i == j else 0.0)
+                for m in range(j):
+                    acc -= L[i, m] * L[j, m]
+                L[i, j] = np.sqrt(max(acc, 1e-300)) if i == j else acc / L[j, j]
+        for c in range(k):  # diag(G^T A^-1 G) = |L^-1 G_c|^2
+            red = 0.0
+            for i in range(b):
+                acc = G[i, c]
+                for m in range(i):
+                    acc -= L[i, m] * y[m]
+                y[i] = acc / L[i, i]
+                red += y[i] * y[i]
+            out[p, c] = np.sqrt(max(prior_var[c] - red, 0.0))
 
 
 def coverage_scale(errors, sd) -> float:
