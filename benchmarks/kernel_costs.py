@@ -11,7 +11,8 @@ pixel of painting:
   function slices them; not counted again in the total);
 - select: ``select_observations`` on the block plus its halo, with the archive's ``valid`` attrs;
 - normals: ``normals_from_observations``;
-- reflectance: ``reflectance_kernel`` with the archive's noise attrs;
+- reflectance: ``reflectance_and_sd_kernel`` (the estimate and its sd, as the stage ``estimate`` runs
+  them) with the archive's noise attrs; ``reflectance_kernel`` in a checkout without it;
 - height: ``robust_poisson`` of the 768 px window around the block (the stage's overlap).
 
 Inputs are read before the clock starts (except the warp's windows). Each kernel runs once
@@ -53,7 +54,7 @@ def measure(archive: str, first_call: bool = False, clock: str = "wall") -> dict
     from paintscan_dask.kernels import integration
     from paintscan_dask.stages import warp
     from paintscan_dask.kernels.resampling import SUPPORT_PX, source_window
-    from paintscan_dask.kernels.shading import reflectance_kernel
+    from paintscan_dask.kernels import shading
     from paintscan_dask.model.priors import as_prior
     from paintscan_dask.stages.observations import observations
 
@@ -81,6 +82,14 @@ def measure(archive: str, first_call: bool = False, clock: str = "wall") -> dict
     noise_dof = np.asarray([float(v) for v in refl_attrs["noise_dof"]])
     prior = as_prior(None)
     weights = normals.luminance_weights(obs.H, n_lamps=obs.light.shape[1])
+    if hasattr(shading, "reflectance_and_sd_kernel"):
+        from paintscan_dask.stages.spectro_points import SD_WAVELENGTH_INDEX
+
+        def reflectance(*args, **kwargs):
+            return shading.reflectance_and_sd_kernel(*args, covariance=prior.covariance,
+                                                     wavelength_index=SD_WAVELENGTH_INDEX, **kwargs)
+    else:
+        reflectance = shading.reflectance_kernel
     pitch = float(group.attrs["pixel_pitch_mm"])
     w0, w1 = (rows - WINDOW) // 2, (cols - WINDOW) // 2
     p, q = integration.gradients_from_normals(np.asarray(group["normal"][:, w0:w0 + WINDOW, w1:w1 + WINDOW]))
@@ -103,7 +112,7 @@ def measure(archive: str, first_call: bool = False, clock: str = "wall") -> dict
         "warp-read": read_windows,
         "select": lambda: select.select_observations(a_halo, obs.light, s_halo, method="lambertian", **select_params),
         "normals": lambda: normals.normals_from_observations(aligned, valid, obs.light, weights=weights),
-        "reflectance": lambda: reflectance_kernel(
+        "reflectance": lambda: reflectance(
             aligned, valid, normal, obs.light, obs.H, incidence_deg=obs.incidence_deg, prior=prior, noise=noise,
             noise_dof=noise_dof, metric_noise=noise / aligned.shape[0]),
         "height": lambda: integration.robust_poisson(p, q, pitch_mm=pitch, scale_um=scale),
