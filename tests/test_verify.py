@@ -82,3 +82,18 @@ def test_an_unfinished_archive_is_not_ok_and_says_which_stage(copy):
 def test_not_an_archive_is_a_usage_error(tmp_path):
     result = _verify(tmp_path / "nothing.zarr")
     assert result.returncode == 2 and "no such archive" in result.stderr
+
+
+def test_an_archive_of_an_earlier_version_is_intact_and_says_what_run_adds(copy):
+    records = archive_io.read_attrs(copy)["paintscan_stages"]
+    del records["estimate"]["params"]["adapt"]  # as the estimate stage of the version before the parameter
+    archive_io.update_attrs(copy, paintscan_stages=records)
+    archive_io.forget(copy, ["reflectance_sd"])
+    result = _verify(copy)
+    assert result.returncode == 0, result.stdout
+    assert ("stage estimate ran in an earlier version of paintscan (before its parameter(s) adapt) and has no "
+            "reflectance_sd; `paintscan run` reruns it to add it") in result.stdout
+    records["estimate"]["params"]["adapt"] = True  # the same gap in a stage of this version is damage
+    archive_io.update_attrs(copy, paintscan_stages=records)
+    report = verify_archive(copy)
+    assert not report.ok and "stage estimate is recorded complete but reflectance_sd is missing" in report.problems

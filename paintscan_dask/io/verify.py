@@ -10,7 +10,10 @@ opening it. ``verify_archive`` reads every chunk of every array from the store a
 - that it decodes (a truncated chunk does not), and its CRC-32C checksum where the archive
   stores one (a flipped byte);
 - that the stage records agree with the data: a finished stage has all its blocks marked,
-  and the inputs it ran on are those the archive now holds.
+  and the inputs it ran on are those the archive now holds. A variable that a stage of this version
+  writes but that stage's record does not have, because it ran in an earlier version (its record
+  lacks parameters the stage has now), is no damage: it is named as outdated, and ``paintscan run``
+  reruns the stage.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ class VerifyReport:
     damaged: list = field(default_factory=list)  # (variable, chunk index, problem)
     problems: list = field(default_factory=list)  # stage records that disagree with the data
     unfinished: list = field(default_factory=list)  # stages not (or no longer) complete
+    outdated: list = field(default_factory=list)  # (stage, variable, parameters): made before the stage wrote it
 
     @property
     def ok(self) -> bool:
@@ -64,6 +68,9 @@ class VerifyReport:
         if self.unfinished:
             out.append(f"{self.archive}: unfinished stage(s): {', '.join(self.unfinished)}; "
                        "run `paintscan run` again to complete it")
+        for stage, variable, new in self.outdated:
+            out.append(f"{self.archive}: stage {stage} ran in an earlier version of paintscan (before its "
+                       f"parameter(s) {', '.join(new)}) and has no {variable}; `paintscan run` reruns it to add it")
         checks = (f"checksums verified on {self.checksummed}" if self.checksummed else "no checksums stored on any")
         checks += f" of the {self.variables} arrays"
         verdict = "intact and complete" if self.ok else (
@@ -187,9 +194,12 @@ def _check_records(attrs: dict, arrays: dict, markers: dict, report: VerifyRepor
         if record.get("status") != "complete":
             report.unfinished.append(f"{stage} ({record.get('status')})")
             continue
+        new = sorted(set(STAGES[stage].parameters) - set(record.get("params", {}))) if stage in STAGES else []
         for output in STAGES[stage].outputs if stage in STAGES else ():
             for variable in _written(output, arrays, markers):
-                if variable not in arrays:
+                if variable not in arrays and new:
+                    report.outdated.append((stage, variable, new))
+                elif variable not in arrays:
                     report.problems.append(f"stage {stage} is recorded complete but {variable} is missing")
                 elif variable not in markers or not np.all(markers[variable][...]):
                     report.problems.append(f"stage {stage} is recorded complete but blocks of {variable} are "
