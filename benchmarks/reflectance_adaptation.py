@@ -21,11 +21,11 @@ import xarray as xr
 import zarr
 
 from paintscan_dask.evaluation.metrics import default_edge_px, painting_mask, sd_coverage
+from paintscan_dask.evaluation.spectro import disc_window, sample_discs
 from paintscan_dask.kernels.shading import reflectance_kernel
 from paintscan_dask.model.colour import delta_e2000, rmse
 from paintscan_dask.stages.observations import observations, stored
-from paintscan_dask.stages.spectro_points import _point_windows, read_points
-from paintscan_dask.evaluation.spectro import sample_discs
+from paintscan_dask.stages.spectro_points import read_points
 
 
 def library_estimates(archive) -> np.ndarray:
@@ -37,7 +37,8 @@ def library_estimates(archive) -> np.ndarray:
     noise = np.asarray(ds.reflectance.attrs["noise_variance"], dtype=np.float64)
     dof = np.array([np.inf if v == "inf" else v for v in ds.reflectance.attrs["noise_dof"]], dtype=np.float64)
     out = np.full(points.measured.shape, np.nan)
-    for i, win in enumerate(_point_windows(points.xy_mm, points.radius_mm, points.pitch_mm, obs.aligned.shape[-2:])):
+    for i, (x, y) in enumerate(points.xy_mm):
+        win = disc_window(x, y, pitch_mm=points.pitch_mm, radius_mm=points.radius_mm, shape=obs.aligned.shape[-2:])
         if win is None:
             continue
         ys, xs = win

@@ -41,6 +41,20 @@ class SpectroComparison:
         return float(np.nanmean(self.de2000))
 
 
+def disc_window(x_mm, y_mm, *, pitch_mm, radius_mm, shape):
+    """(ys, xs) slices of the pixels a disc of ``radius_mm`` around (x_mm, y_mm) can touch on a (rows, cols)
+    grid (``sample_discs``), or None if it lies off the grid.
+
+    >>> disc_window(1.0, 0.0, pitch_mm=0.1, radius_mm=0.2, shape=(50, 50))
+    (slice(0, 3, None), slice(8, 13, None))
+    """
+    rows, cols = shape
+    c, r, rad = x_mm / pitch_mm, y_mm / pitch_mm, radius_mm / pitch_mm
+    r0, r1 = max(int(np.floor(r - rad)), 0), min(int(np.ceil(r + rad)) + 1, rows)
+    c0, c1 = max(int(np.floor(c - rad)), 0), min(int(np.ceil(c + rad)) + 1, cols)
+    return (slice(r0, r1), slice(c0, c1)) if r0 < r1 and c0 < c1 else None
+
+
 def sample_discs(reflectance_array, xy_mm, *, pitch_mm, radius_mm=0.5) -> np.ndarray:
     """Mean spectrum (n, 61) of the pixels within ``radius_mm`` of each point (x_mm, y_mm).
 
@@ -49,15 +63,14 @@ def sample_discs(reflectance_array, xy_mm, *, pitch_mm, radius_mm=0.5) -> np.nda
     left out; a disc with none gives NaN (also for points off the painting).
     """
     data = reflectance_array.data if hasattr(reflectance_array, "dims") else reflectance_array  # xarray
-    _, rows, cols = data.shape
     out = np.full((len(xy_mm), data.shape[0]), np.nan)
     rad_px = radius_mm / pitch_mm
     for i, (x, y) in enumerate(np.asarray(xy_mm, dtype=np.float64)):
-        c, r = x / pitch_mm, y / pitch_mm
-        r0, r1 = max(int(np.floor(r - rad_px)), 0), min(int(np.ceil(r + rad_px)) + 1, rows)
-        c0, c1 = max(int(np.floor(c - rad_px)), 0), min(int(np.ceil(c + rad_px)) + 1, cols)
-        if r0 >= r1 or c0 >= c1:
+        window = disc_window(x, y, pitch_mm=pitch_mm, radius_mm=radius_mm, shape=data.shape[1:])
+        if window is None:
             continue
+        (r0, r1), (c0, c1) = ((w.start, w.stop) for w in window)
+        c, r = x / pitch_mm, y / pitch_mm
         rr, cc = np.mgrid[r0:r1, c0:c1]
         disc = (rr - r) ** 2 + (cc - c) ** 2 <= max(rad_px, 0.5) ** 2
         if not disc.any():

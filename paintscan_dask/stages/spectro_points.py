@@ -16,7 +16,7 @@ import numpy as np
 import xarray as xr
 import zarr
 
-from paintscan_dask.evaluation.spectro import sample_discs
+from paintscan_dask.evaluation.spectro import disc_window, sample_discs
 from paintscan_dask.io import archive as archive_io
 from paintscan_dask.kernels.adaptation import (MIN_ADAPT_POINTS, coverage_scale, leave_one_out_shifts, mean_shift,
                                                null_space_projector)
@@ -38,19 +38,6 @@ class PointAdaptation:
     @property
     def adapted(self) -> bool:
         return bool(np.any(self.shift))
-
-
-def _point_windows(xy_mm, radius_mm, pitch_mm, shape):
-    """Per point: (ys, xs) of the pixels its disc can touch (as ``sample_discs``), or None off the painting."""
-    rows, cols = shape
-    rad = radius_mm / pitch_mm
-    out = []
-    for x, y in xy_mm:
-        c, r = x / pitch_mm, y / pitch_mm
-        r0, r1 = max(int(np.floor(r - rad)), 0), min(int(np.ceil(r + rad)) + 1, rows)
-        c0, c1 = max(int(np.floor(c - rad)), 0), min(int(np.ceil(c + rad)) + 1, cols)
-        out.append((slice(r0, r1), slice(c0, c1)) if r0 < r1 and c0 < c1 else None)
-    return out
 
 
 @dataclass(frozen=True)
@@ -91,7 +78,8 @@ def adapt_to_points(points: SpectroPoints | None, window, *, shape, H, covarianc
     xy, measured, radius, pitch = points.xy_mm, points.measured, points.radius_mm, points.pitch_mm
     estimate = np.full(measured.shape, np.nan)
     sd = np.full((len(xy), len(SD_WAVELENGTH_INDEX)), np.nan)
-    for i, win in enumerate(_point_windows(xy, radius, pitch, shape)):
+    for i, (x, y) in enumerate(xy):
+        win = disc_window(x, y, pitch_mm=pitch, radius_mm=radius, shape=shape)
         if win is None:
             continue
         ys, xs = win
