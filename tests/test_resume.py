@@ -122,6 +122,8 @@ def small_scanset(tmp_path_factory):
     ("a.zarr/zarr.json", 2),  # once it exists: creating it took two writes, and one alone was refused forever
     ("a.zarr/x/c/0", 1),      # declaring: a coordinate declared but not yet filled was never filled
     ("a.zarr/direction/c/0", 1),
+    ("a.zarr/x/zarr.json", 2),  # a coordinate created, its attributes (a second write) not yet written
+    ("a.zarr/spectro_x/zarr.json", 2),  # the same for a small table
     ("a.zarr/raw/c/0/0/0/0/1", 1),  # a block of raw written, its completion marker not
     ("paintscan_progress/raw/c/0/0/0/1/0", 1),
 ])

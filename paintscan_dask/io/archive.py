@@ -88,7 +88,8 @@ def declare(archive, template: xr.Dataset, chunks: dict[str, tuple], packing: di
     ``template`` holds dask-backed data variables (never computed) and numpy
     coordinates (written now). ``chunks`` gives each variable's Zarr chunk
     shape. Variables already declared with the same shape keep their data and
-    progress (a resumed run; their attributes are made the template's); others are declared afresh. The coordinates are
+    progress (a resumed run); others are declared afresh. Variables and coordinates already in the archive
+    are given the template's attributes (``_restore_attrs``). The coordinates are
     written every time: a run killed while declaring may have left one
     declared but never filled (it would read as fill values), and they are
     small. ``packing`` maps a variable to its CF packing (e.g. ``REFLECTANCE_PACKING``): the stage then
@@ -101,10 +102,7 @@ def declare(archive, template: xr.Dataset, chunks: dict[str, tuple], packing: di
         with _quiet():
             existing = {name: group[name].shape for name in group.array_keys()}
         keep = [n for n, v in template.data_vars.items() if existing.get(n) == v.shape]
-        for name in keep:  # a run killed between creating an array and writing its attributes left none
-            want = jsonable(template[name].attrs)
-            if any(group[name].attrs.get(k) != v for k, v in want.items()):
-                zarr.open_array(str(archive), path=name, mode="r+").attrs.update(want)
+        _restore_attrs(archive, template, existing)
         template = template.drop_vars(keep)
         if not template.data_vars and not template.coords:
             return
@@ -142,11 +140,28 @@ def forget(archive, names) -> None:
 
 def write_variables(archive, dataset: xr.Dataset) -> None:
     """Write small, in-memory variables (metadata tables) into the archive at once."""
+    group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
+    with _quiet():
+        _restore_attrs(archive, dataset, set(group.array_keys()))
     dataset = dataset.assign_attrs(read_attrs(archive))  # to_zarr(mode="a") replaces root attrs
     encoding = {name: {"compressors": compressors()} for name in dataset.variables}
     with _quiet():
         dataset.to_zarr(archive, mode="a", zarr_format=3, consolidated=True, write_empty_chunks=True,
                         encoding=_new_only(archive, encoding))
+
+
+def _restore_attrs(archive, dataset: xr.Dataset, existing) -> None:
+    """Give the variables of ``dataset`` that the archive already holds (names in ``existing``) their
+    attributes: xarray creates an array and writes its attributes in two steps, and it leaves the
+    attributes of an existing array alone, so a run killed between the two steps would leave them empty
+    for good."""
+    group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
+    for name in dataset.variables:
+        if name not in existing:
+            continue
+        want = jsonable(dataset[name].attrs)
+        if any(group[name].attrs.get(k) != v for k, v in want.items()):
+            zarr.open_array(str(archive), path=name, mode="r+").attrs.update(want)
 
 
 def _new_only(archive, encoding: dict) -> dict:
