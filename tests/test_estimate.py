@@ -120,3 +120,17 @@ def test_reflectance_is_stored_to_within_half_a_code_and_plain_xarray_decodes_it
     decoded = xr.open_zarr(one_pass).reflectance
     assert codes.dtype == np.uint16 and decoded.attrs["units"] == "1"
     np.testing.assert_array_equal(decoded.values, archive_io.unpack_reflectance(codes))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_compiled_packing_equals_its_numpy_reference(dtype):
+    """Every code, on values around each rounding boundary (half-way between codes), out of range, NaN, +-inf,
+    in a non-contiguous array of any shape."""
+    step = archive_io.REFLECTANCE_PACKING["scale_factor"]
+    rng = np.random.default_rng(6)
+    halves = (rng.integers(0, 65535, 20000) + 0.5) * step - 0.5
+    values = np.concatenate([rng.uniform(-0.6, 1.6, 20000), halves, np.nextafter(halves, 2), np.nextafter(halves, -2),
+                             [np.nan, np.inf, -np.inf, -0.5, 1.5, 0.0]]).astype(dtype)
+    cube = values[: 3 * 7 * 2857].reshape(3, 7, 2857)[:, ::2, 1:]
+    for v in (values, cube):
+        np.testing.assert_array_equal(archive_io.pack_reflectance(v), archive_io._pack_reflectance_numpy(v))

@@ -233,6 +233,21 @@ def test_compiled_trimmed_residuals_equal_numpy():
     np.testing.assert_allclose(got_residual, residual, rtol=1e-9, atol=1e-12)
 
 
+def test_compiled_trimmed_residuals_of_black_pixels_equal_numpy():
+    """A pixel dark in every valid observation (a black paint seen from 4 directions): the fit predicts 0
+    against a floor of 0, and 0 / 0 and x / 0 are NumPy's nan and inf (then ``nan_to_num``), not an error."""
+    from paintscan_dask.kernels.lambertian_fit import trimmed_residuals, trimmed_residuals_numba
+
+    intensity, light, valid, _ = _fit_inputs(shape=(4, 6), seed=8)
+    intensity[:, :4] = 0.0
+    intensity[0, 3], valid[0, 3] = 0.7, False  # dark where valid, lit where not: x / 0
+    residual, kept = trimmed_residuals(intensity, light, valid, trim=2)
+    got_residual, got_kept = trimmed_residuals_numba(intensity, light, valid, trim=2)
+    np.testing.assert_array_equal(got_kept, kept)
+    np.testing.assert_allclose(got_residual, residual, rtol=1e-9, atol=1e-12)
+    assert residual[0, 3] > 1e300
+
+
 @pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
 def test_intensity_and_usable_is_nansum_and_usable(dtype):
     from paintscan_dask.kernels.selection import intensity_and_usable, usable

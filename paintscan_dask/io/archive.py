@@ -16,6 +16,7 @@ import warnings
 from contextlib import contextmanager
 from pathlib import Path
 
+import numba
 import numpy as np
 import xarray as xr
 import yaml
@@ -67,7 +68,31 @@ the 61 (``xarray``'s ``interp`` gives the rest), 26 bytes per pixel."""
 
 
 def pack_reflectance(values) -> np.ndarray:
-    """Reflectance values -> their stored uint16 codes (``REFLECTANCE_PACKING``)."""
+    """Reflectance values -> their stored uint16 codes (``REFLECTANCE_PACKING``), in one compiled pass.
+
+    ``code = clip(rint((value - add_offset) / scale_factor), 0, 65534)``, 65535 for NaN; equal to
+    ``_pack_reflectance_numpy``, its tested reference, which takes 27 x as long (0.25 against 0.0094 s
+    on 61 x 512 x 512 float32 values, its temporaries 128 MB each).
+    """
+    p = REFLECTANCE_PACKING
+    values = np.ascontiguousarray(values)
+    codes = np.empty(values.shape, np.uint16)
+    _pack_codes(values.reshape(-1), float(p["add_offset"]), float(p["scale_factor"]), int(p["_FillValue"]),
+                codes.reshape(-1))
+    return codes
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _pack_codes(values, offset, scale, fill, codes):
+    for i in range(values.size):
+        value = values[i]
+        if np.isnan(value):
+            codes[i] = fill
+        else:
+            codes[i] = min(max(np.rint((np.float64(value) - offset) / scale), 0.0), fill - 1.0)
+
+
+def _pack_reflectance_numpy(values) -> np.ndarray:
     p = REFLECTANCE_PACKING
     values = np.asarray(values, dtype=np.float64)
     codes = np.clip(np.round((values - p["add_offset"]) / p["scale_factor"]), 0, p["_FillValue"] - 1)

@@ -12,7 +12,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _weighted_rows(out, index, weights, n, table, width):
     """``out[:width] = sum_q weights[q] table[index[q], :width]`` over q < n, four rows at a time (the
     caller pads index and weights, with weight 0, to whole groups of 4)."""
@@ -24,7 +24,7 @@ def _weighted_rows(out, index, weights, n, table, width):
             out[t] += w0 * table[j0, t] + w1 * table[j1, t] + w2 * table[j2, t] + w3 * table[j3, t]
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _nearest_listed(z, centres, neighbours, neighbour_dist, descent, cell, delta):
     """Nearest centre of each row of z, proved from the neighbour lists (compiled); True where unproved.
 
@@ -74,7 +74,7 @@ def _nearest_listed(z, centres, neighbours, neighbour_dist, descent, cell, delta
     return unresolved
 
 
-@numba.njit(nogil=True, cache=True, fastmath={"contract"})
+@numba.njit(nogil=True, cache=True, error_model="numpy", fastmath={"contract"})
 def _expm1_positive(x, n, bits, out):
     """out[:n] = exp(x[:n]) - 1 in float32 for 0 < x <= 88, in loops that vectorise (compiled).
 
@@ -98,7 +98,7 @@ def _expm1_positive(x, n, bits, out):
         out[q] = small if x_q < np.float32(0.35) else out[q] * scale[q] - np.float32(1)
 
 
-@numba.njit(nogil=True, cache=True, fastmath={"contract"})
+@numba.njit(nogil=True, cache=True, error_model="numpy", fastmath={"contract"})
 def _local_rows_kernel(r, noise, z, cell, delta, order, centres, U, bias, bound, fallback, hs, hs_centres, whiten, mu, A_whitened,
                        noise_whiten, HC_whitened, candidates, samples, blend, max_log, out):
     """The estimates of ``_local_rows`` for the rows ``order`` (sorted by cell) into out (compiled).

@@ -109,7 +109,7 @@ def _posterior_sd_numpy(H, covariance, noise_rows, wavelength_index=slice(None))
     return np.sqrt(np.maximum(out, 0.0))
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _posterior_sd_rows(G, HSH, prior_var, noise_rows, out):
     b, k = G.shape
     L = np.empty((b, b))

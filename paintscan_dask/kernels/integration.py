@@ -265,7 +265,7 @@ def _pcg(wx, wy, b, z, *, rtol, maxiter):
     return z, int(maxiter)
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _weighted_laplacian(v, wx, wy, out):
     """``out = D^T W D v`` (the weighted 5-point Laplacian, natural boundary); returns ``v . out``."""
     rows, cols = v.shape
@@ -287,7 +287,7 @@ def _weighted_laplacian(v, wx, wy, out):
     return total
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _dot(a, b):
     """``sum(a * b)`` of two arrays of one shape."""
     a, b = a.ravel(), b.ravel()
@@ -297,7 +297,7 @@ def _dot(a, b):
     return total
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _update_direction(direction, pre, beta):
     """``direction = pre + beta direction`` in place."""
     d, z = direction.ravel(), pre.ravel()
@@ -305,7 +305,7 @@ def _update_direction(direction, pre, beta):
         d[k] = z[k] + beta * d[k]
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _step(x, r, direction, product, alpha):
     """``x += alpha direction``, ``r -= alpha product`` in place; returns ``r . r``."""
     xs, rs, d, ad = x.ravel(), r.ravel(), direction.ravel(), product.ravel()

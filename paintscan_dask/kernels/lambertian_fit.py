@@ -182,7 +182,7 @@ def _fma(typingctx, a, b, c):
     return types.float64(types.float64, types.float64, types.float64), codegen
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _dot3(a0, a1, a2, b0, b1, b2):
     """``a . b`` as OpenBLAS's dgemm computes a product over three terms: ``fma(a2, b2, fma(a1, b1,
     a0 b0))`` (0 mismatches in 10,100 products of (8, 3) and (3, 3) by (3, P) matrices, AMD EPYC;
@@ -190,7 +190,7 @@ def _dot3(a0, a1, a2, b0, b1, b2):
     return _fma(a2, b2, _fma(a1, b1, a0 * b0))
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _relative_residual_pixel(intensity, light, valid, p, out):
     """``relative_residual`` of pixel ``p`` (column of ``intensity`` and ``valid``) into ``out`` (D,)."""
     d = light.shape[0]
@@ -226,12 +226,12 @@ def _relative_residual_pixel(intensity, light, valid, p, out):
         out[j] = finite_value((intensity[j, p] - pred) / np.maximum(pred, floor))
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _near(a, b, tol):
     return abs(a - b) <= tol * max(abs(a), abs(b))
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _trio_consensus(intensity, usable, limit, light, trios, inverses, tol, keep, unsure):
     """``_best_consensus`` on the (D, P) columns into ``keep`` (D, P); flags in ``unsure`` the pixels
     with a residual within ``tol`` of ``limit``. Fits through unusable or back-facing trios, which
@@ -282,7 +282,7 @@ def _trio_consensus(intensity, usable, limit, light, trios, inverses, tol, keep,
                 keep[j, p] = usable[j, p]
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _doubt_pixels(intensity, light, valid, limit, tol, rel, unsure):
     """Least-squares residuals ``rel`` (D, P) of every pixel over ``valid``; True where one exceeds ``limit``."""
     d, n_pixels = intensity.shape
@@ -298,7 +298,7 @@ def _doubt_pixels(intensity, light, valid, limit, tol, rel, unsure):
     return doubt
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _top_up(intensity, light, usable, keep, min_kept, tol, rel, bright, unsure):
     """``consensus_fit``'s refit and top-up of the columns ``keep`` (D, P); fills ``rel`` and ``bright``."""
     d, n_pixels = intensity.shape
@@ -354,7 +354,7 @@ def trimmed_residuals_numba(intensity, light, valid, *, trim):
     return residual, kept
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _trimmed_residuals(intensity, light, kept, trim, tol, residual, unsure):
     d, n_pixels = intensity.shape
     r = np.empty(d)

@@ -130,7 +130,7 @@ def luminance(aligned, weights) -> np.ndarray:
     return out
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _luminance(values, weights, out):
     """``I = w_0 rho_0 + w_1 rho_1 + w_2 rho_2`` in float64, summed in ``np.einsum``'s order."""
     d, n_lamp, n_channel, n_pixels = values.shape
@@ -314,7 +314,7 @@ _RCOND_MARGIN = 1e-9
 skip the eigenvalues of ``G``: their closed form is exact to ~1e-16 of ``lambda_max``."""
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _eigenvalues3_pixel(s00, s01, s02, s11, s12, s22):
     """``_eigenvalues3`` of one symmetric matrix (ascending)."""
     q = (s00 + s11 + s22) / 3
@@ -330,7 +330,7 @@ def _eigenvalues3_pixel(s00, s01, s02, s11, s12, s22):
     return smallest, 3 * q - largest - smallest, largest
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _cross_rows(S, cof):
     """Cofactor rows of the 3x3 ``S`` (``_cofactors``) into ``cof`` (3, 3)."""
     for i in range(3):
@@ -340,7 +340,7 @@ def _cross_rows(S, cof):
         cof[i, 2] = S[a, 0] * S[b, 1] - S[a, 1] * S[b, 0]
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _ps_per_lamp(I, valid, light, outer, min_rcond, refine, cos_i, normal, albedo):
     """``_ps_batch`` with ``albedo_model="per_lamp"``, pixel by pixel: fills ``normal`` (3, P) and
     ``albedo`` (L, P) (NaN stays where rejected); ``outer`` (D, L, 9) holds the ``l l^T``. Same

@@ -74,7 +74,7 @@ def white_normalise_numpy(raw, white, signal):
     return np.where(white > 0, rho, np.nan).astype(np.float32)
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _white_normalise(raw, white, signal, out):
     n_lamp, n_channel, h, w = out.shape
     for k in range(n_lamp):
@@ -119,7 +119,7 @@ def coverage(affine, rows, cols, scan_shape, margin=0):
     return out
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _coverage(affine, r0, c0, y_max, x_max, low, out):
     for i in range(out.shape[0]):
         for j in range(out.shape[1]):
@@ -158,7 +158,7 @@ def resample_ndimage(values, matrix, shape, *, kernel=DEFAULT_KERNEL):
     return np.stack(out).astype(np.float32).reshape(*lead, *shape)
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def finite_value(v):
     """``np.nan_to_num`` of one float64 (compiled, for the per-pixel loops)."""
     if v != v:
@@ -170,7 +170,7 @@ def finite_value(v):
     return v
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _bilinear_footprint(matrix, r, c, h, w):
     """Neighbours (i0, j0, i1, j1) and weights (wy0, wx0, wy1, wx1) of output pixel (c, r) in an (h, w) input:
     ``map_coordinates(order=1, mode="nearest")``'s arithmetic (``bilinear_planes``)."""
@@ -185,7 +185,7 @@ def _bilinear_footprint(matrix, r, c, h, w):
     return i0, j0, min(i0 + 1, h - 1), min(j0 + 1, w - 1), wy0, wx0, 1.0 - wy0, 1.0 - wx0
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def bilinear_planes(planes, matrix, out, finite=False):
     """Bilinear resampling of ``planes`` (n, h, w) float32 into ``out`` (n, rows, cols) float32.
 
@@ -296,7 +296,7 @@ lamps). Measured side by side on the windows of the central 512 px block of a 10
 0.132 / 0.330, the whole block 0.114 / 0.264, ``warp_steps`` 0.200 / 0.418."""
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _warp_tiles(counts, white, signal, matrix, affine, r0, c0, y_last, x_last, full_scale, saturated_weight, tile,
                 rho, saturated):
     n_lamp, n_channel, h, w = counts.shape
@@ -350,7 +350,7 @@ def _interleave(counts, white, signal, full_scale, i0, i1, j0, j1, planes):
                 out[j, p] = full[j]
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _bilinear_interleaved(planes, i_origin, j_origin, h, w, matrix, affine, r0, c0, tr, tr1, tc, tc1, y_last, x_last,
                           saturated_weight, rho, saturated):
     """``bilinear_planes``'s arithmetic for the block's output rows tr:tr1, cols tc:tc1 from the pixel-interleaved

@@ -71,7 +71,7 @@ def intensity_and_usable(aligned, saturated=None):
     return intensity, valid
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _intensity_and_usable(values, clipped, intensity, valid):
     d, n_lamp, n_channel, n_pixels = values.shape
     for j in range(d):
@@ -156,7 +156,7 @@ def median_network(size):
     return np.array(kept[::-1], np.int64).reshape(-1, 2), width
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _median_filter(image, size, pairs, width, out):
     rows, cols = image.shape
     half = size // 2

@@ -381,7 +381,7 @@ def _combined_moderated(aligned, valid, normal, light, incidence_deg=DEFAULT_INC
     return rho, count
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _combine_kernel(cube, valid, normal, light, cos_i, min_shading, sigma2, d0, moderate, rho, count):
     """``_shading_fit``, ``_residual_sums`` and ``moderated_count`` per image row (compiled), into rho and count."""
     n_dir, lamps, _, rows, cols = cube.shape
