@@ -4,7 +4,7 @@
 description: every stage of the method at full resolution
 stages:
   ingest:
-    chunk: 1024        # rows and columns of a chunk of raw (docs/performance.md)
+    chunk: 512         # rows and columns of a chunk of raw (docs/performance.md)
   register: {}
   estimate: {}       # warp, select, normals and reflectance in one pass; aligned is not stored
   height: {}

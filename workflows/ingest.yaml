@@ -3,4 +3,4 @@
 description: the scans and calibration tables of a scan set, as ingested
 stages:
   ingest:
-    chunk: 1024
+    chunk: 512

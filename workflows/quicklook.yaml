@@ -7,7 +7,7 @@
 description: every stage of the method on scans binned 4 x 4 px, for a fast first look
 stages:
   ingest:
-    chunk: 1024        # rows and columns of a chunk of the binned raw
+    chunk: 512         # rows and columns of a chunk of the binned raw
     bin: 4             # area mean of 4 x 4 scan pixels per archive pixel
   register: {}
   estimate: {}       # warp, select, normals and reflectance in one pass; aligned is not stored

@@ -5,7 +5,7 @@
 description: every stage of the method at full resolution, storing aligned between them
 stages:
   ingest:
-    chunk: 1024
+    chunk: 512
   register: {}
   warp: {}
   select: {}

@@ -29,11 +29,13 @@ from paintscan_dask.parameters import Integer
 from paintscan_dask.io.scanset import ScanSet
 from paintscan_dask.io.tiff import read_window
 
-RAW_CHUNK = 1024
-"""Rows and columns of one chunk of ``raw`` (see docs/performance.md for the choice)."""
+RAW_CHUNK = 512
+"""Rows and columns of one chunk of ``raw``. The estimate stage decodes every chunk its rotated windows
+touch: on a 2048 px painting, 512 px chunks against 1024 took its median time from 42.5 to 38.1 s and
+the run's peak RSS from 1.64 to 1.44 GB, the same archive bit for bit (docs/performance.md)."""
 
 TASK_CHUNKS = 4
-"""Chunks along a row that one ingest task reads and writes (a window of 1024 x 4096 px is 24 MiB)."""
+"""Chunks along a row that one ingest task reads and writes (a window of 512 x 2048 px is 6 MiB)."""
 
 
 SATURATED_SHARE = 0.25
