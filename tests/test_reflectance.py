@@ -138,6 +138,22 @@ def test_prior_dof_recovers_the_spread_of_pixel_variances():
     assert np.all(shading.prior_dof_of(alike, dof) > 50)
 
 
+def test_noise_moments_evaluate_the_special_functions_once_per_distinct_dof_with_the_same_values():
+    from scipy.special import digamma, polygamma
+    from scipy.stats import chi2
+
+    rng = np.random.default_rng(7)
+    dof = rng.integers(1, 16, (2, 5000)).astype(float)
+    s2 = 0.01 * rng.chisquare(dof) / dof
+    s2[0, :7] = np.nan
+    keep = np.isfinite(s2[0])
+    expected = np.median(s2[0, keep] / (chi2.median(dof[0, keep]) / dof[0, keep]))
+    assert shading.noise_variance_of(s2, dof)[0] == expected
+    half = dof / 2.0
+    np.testing.assert_array_equal(shading._per_value(digamma, half), digamma(half))
+    np.testing.assert_array_equal(shading._per_value(lambda x: polygamma(1, x), half), polygamma(1, half))
+
+
 def test_noise_dof_refuses_what_is_not_a_positive_number(H, small_prior):
     _, aligned, valid, normal, light = scene(H)
     for bad in ("many", 0.0, [1.0, 2.0]):

@@ -198,8 +198,15 @@ def noise_variance_of(s2, dof) -> np.ndarray:
     for b, (v, d) in enumerate(zip(s2, dof)):
         keep = np.isfinite(v) & np.isfinite(d)
         if keep.any():
-            out[b] = np.median(v[keep] / (chi2.median(d[keep]) / d[keep]))
+            out[b] = np.median(v[keep] / (_per_value(chi2.median, d[keep]) / d[keep]))
     return out
+
+
+def _per_value(function, values):
+    """``function(values)`` evaluated once per distinct value: the degrees of freedom take a few integer
+    values over 10^5 pixels, and scipy's chi^2 median and polygamma took 1.9 s on them at 2048 px."""
+    distinct, index = np.unique(values, return_inverse=True)
+    return function(distinct)[index.reshape(values.shape)]
 
 
 def prior_dof_of(s2, dof) -> np.ndarray:
@@ -228,8 +235,8 @@ def prior_dof_of(s2, dof) -> np.ndarray:
         if keep.sum() < 2:
             continue
         half = d[keep] / 2.0
-        e = np.log(v[keep]) - digamma(half) + np.log(half)  # log s^2 with its chi^2 bias taken out
-        excess = e.var() - polygamma(1, half).mean()
+        e = np.log(v[keep]) - _per_value(digamma, half) + np.log(half)  # log s^2 with its chi^2 bias taken out
+        excess = e.var() - _per_value(lambda x: polygamma(1, x), half).mean()
         out[b] = np.inf if excess <= 0 else brentq(lambda x: polygamma(1, x / 2) - excess, 1e-6, 1e8)
     return out
 
