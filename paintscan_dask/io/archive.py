@@ -127,7 +127,7 @@ def declare(archive, template: xr.Dataset, chunks: dict[str, tuple], packing: di
         with _quiet():
             existing = {name: group[name].shape for name in group.array_keys()}
         keep = [n for n, v in template.data_vars.items() if existing.get(n) == v.shape]
-        _restore_attrs(archive, template, existing)
+        _restore_attrs(archive, template)
         template = template.drop_vars(keep)
         if not template.data_vars and not template.coords:
             return
@@ -165,9 +165,7 @@ def forget(archive, names) -> None:
 
 def write_variables(archive, dataset: xr.Dataset) -> None:
     """Write small, in-memory variables (metadata tables) into the archive at once."""
-    group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
-    with _quiet():
-        _restore_attrs(archive, dataset, set(group.array_keys()))
+    _restore_attrs(archive, dataset)
     dataset = dataset.assign_attrs(read_attrs(archive))  # to_zarr(mode="a") replaces root attrs
     encoding = {name: {"compressors": compressors()} for name in dataset.variables}
     with _quiet():
@@ -175,12 +173,13 @@ def write_variables(archive, dataset: xr.Dataset) -> None:
                         encoding=_new_only(archive, encoding))
 
 
-def _restore_attrs(archive, dataset: xr.Dataset, existing) -> None:
-    """Give the variables of ``dataset`` that the archive already holds (names in ``existing``) their
-    attributes: xarray creates an array and writes its attributes in two steps, and it leaves the
-    attributes of an existing array alone, so a run killed between the two steps would leave them empty
-    for good."""
+def _restore_attrs(archive, dataset: xr.Dataset) -> None:
+    """Give the variables of ``dataset`` that the archive already holds their attributes: xarray creates
+    an array and writes its attributes in two steps, and it leaves the attributes of an existing array
+    alone, so a run killed between the two steps would leave them empty for good."""
     group = zarr.open_group(str(archive), mode="r", use_consolidated=False)
+    with _quiet():
+        existing = set(group.array_keys())
     for name in dataset.variables:
         if name not in existing:
             continue
