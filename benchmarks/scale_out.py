@@ -4,8 +4,8 @@
 
 Runs the default workflow (`workflows/archive.yaml`) on SCANSET into a fresh archive in WORKDIR four
 ways, one after the other and interleaved over ``--repeats``: dask's threaded scheduler with 1 and 2
-threads, and a ``distributed.LocalCluster`` on loopback with 1 and 2 single-threaded process workers
-(what ``paintscan run --cluster local`` starts, there with one worker per core). Prints, per way, the
+threads, and ``pipeline.local_cluster`` with 1 and 2 single-threaded process workers (what
+``paintscan run --cluster local`` starts, there with one worker per core). Prints, per way, the
 wall time of the run and each stage's seconds (``paintscan_stages``), medians over the repeats, and
 the speed-up of 2 workers over 1. Each archive is compared with the first one, variable by variable:
 the scheduler must not change a bit.
@@ -24,7 +24,7 @@ import dask
 import numpy as np
 import xarray as xr
 
-from paintscan_dask.pipeline import run
+from paintscan_dask.pipeline import local_cluster, run
 
 WAYS = ("threads-1", "threads-2", "processes-1", "processes-2")
 
@@ -38,10 +38,9 @@ def run_once(scanset: Path, archive: Path, way: str) -> dict:
         with dask.config.set(scheduler="threads", num_workers=int(workers)):
             run(scanset, archive)
     else:
-        from distributed import Client, LocalCluster
+        from distributed import Client
 
-        with LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True, host="127.0.0.1",
-                          dashboard_address=None) as cluster, Client(cluster):
+        with local_cluster(int(workers)) as cluster, Client(cluster):
             run(scanset, archive)
     seconds = {"run": time.perf_counter() - start}
     stages = json.loads((archive / "zarr.json").read_text())["attributes"]["paintscan_stages"]

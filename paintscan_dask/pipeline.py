@@ -166,7 +166,7 @@ def scheduler(cluster: str | None = None, address: str | None = None, *,
         with dask.config.set(scheduler="threads"):
             yield None
         return
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     if address is not None:
         try:
@@ -177,11 +177,25 @@ def scheduler(cluster: str | None = None, address: str | None = None, *,
             log.info("joined the cluster at %s; dashboard: %s", address, client.dashboard_link)
             yield client
         return
-    with LocalCluster(processes=True, threads_per_worker=1, host="127.0.0.1",
-                      dashboard_address=f"127.0.0.1:{dashboard_port}") as local, Client(local) as client:
+    with local_cluster(dashboard_address=f"127.0.0.1:{dashboard_port}") as local, Client(local) as client:
         log.info("started a LocalCluster of %d process workers; dashboard: %s",
                  len(local.workers), client.dashboard_link)
         yield client
+
+
+@contextmanager
+def local_cluster(n_workers: int | None = None, *, dashboard_address: str | None = None):
+    """A ``distributed.LocalCluster`` of single-threaded process workers on loopback (one per core by
+    default), spawned without distributed's ``MALLOC_TRIM_THRESHOLD_=65536``: with it, glibc maps and
+    unmaps every temporary array of more than 128 KiB afresh, and registration took 45.6 s instead of
+    12.0 in a worker (1024 px painting, synchronous in both)."""
+    from distributed import LocalCluster
+
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        cluster = LocalCluster(n_workers=n_workers, processes=True, threads_per_worker=1, host="127.0.0.1",
+                               dashboard_address=dashboard_address)
+    with cluster:
+        yield cluster
 
 
 def software_versions() -> dict:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import queue
 import re
 import subprocess
@@ -68,6 +69,7 @@ def test_bad_dashboard_port_is_refused(port):
 def test_process_workers_give_the_threaded_result_and_serve_the_dashboard(tmp_path):
     root, _ = make_scanset(tmp_path / "scanset", shape=(300, 260), seed=9)
     threaded = run(root, tmp_path / "threads.zarr", workflow=load_workflow("ingest", overrides=["ingest.chunk=128"]))
+    inherited = "MALLOC_TRIM_THRESHOLD_" in os.environ  # a nanny sets it in its own process, too
     with scheduler("local", dashboard_port=0) as client:  # any free port: no clash with another cluster
         assert client is not None and len(client.scheduler_info()["workers"]) >= 1
         assert all(w["nthreads"] == 1 for w in client.scheduler_info()["workers"].values())
@@ -75,6 +77,8 @@ def test_process_workers_give_the_threaded_result_and_serve_the_dashboard(tmp_pa
         assert client.dashboard_link.startswith("http://127.0.0.1:")
         with urllib.request.urlopen(client.dashboard_link.replace("/status", "/health"), timeout=10) as answer:
             assert answer.status == 200
+        if not inherited:  # glibc's own, adaptive thresholds in the workers
+            assert set(client.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_").values()) == {None}
     a, b = xr.open_zarr(threaded), xr.open_zarr(distributed)
     for name in ("raw", "white_raw"):
         np.testing.assert_array_equal(a[name].values, b[name].values)
