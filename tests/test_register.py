@@ -10,8 +10,8 @@ import zarr
 from scipy import ndimage
 
 from paintscan_dask.evaluation.metrics import reprojection_error
-from paintscan_dask.kernels.registration import (central_gradient, chromaticity, fit_affine, lk_translation,
-                                                 normal_equations, prepare_features, warp_window)
+from paintscan_dask.kernels.registration import (LK_LINEAR_STEPS, central_gradient, chromaticity, fit_affine,
+                                                 lk_translation, normal_equations, prepare_features, warp_window)
 from paintscan_dask.model.conventions import affine_rotation_deg, placement_affine
 from paintscan_dask.stages.register import register_archive
 
@@ -274,3 +274,84 @@ def test_central_gradient_is_numpys():
     for got, expected in zip(central_gradient(values), np.gradient(values, axis=(0, 1))):
         assert got.dtype == np.float32
         np.testing.assert_array_equal(got, expected)
+
+
+def odd_warp_inputs(seed, shape=(37, 53, 3)):
+    """A reference tile, its gradients, a warped scan and weights of an odd shape, the scan a shifted ref."""
+    rng = np.random.default_rng(seed)
+    ref = ndimage.gaussian_filter(rng.random(shape), (2, 2, 0)).astype(np.float32)
+    features = (np.roll(ref, (1, -1), axis=(0, 1)) + 0.01 * rng.standard_normal(shape)).astype(np.float32)
+    features[5:9, 10:16] += 0.2  # an outlier for the Tukey weights
+    weight = (rng.random(shape[:2]) > 0.2).astype(np.float32)
+    gy_ref, gx_ref = central_gradient(ref)
+    return ref, gx_ref, gy_ref, features, weight
+
+
+@pytest.mark.parametrize("robust, steps", [(False, 1), (True, 1), (True, 7)])
+def test_compiled_warp_steps_equal_numpy_to_float32_rounding(robust, steps):
+    """The compiled steps of one warp against their NumPy reference; the residual and gradients bit for bit."""
+    from paintscan_dask.kernels._lucas_kanade_compiled import _residual_and_gradients
+    from paintscan_dask.kernels.registration import _warp_steps_compiled, _warp_steps_numpy
+
+    ref, gx_ref, gy_ref, features, weight = odd_warp_inputs(9)
+    work = np.full((11, *ref.shape), np.nan, np.float32)
+    reference = _warp_steps_numpy(ref, gx_ref, gy_ref, features, weight, robust, None, steps, 0.0)
+    compiled = _warp_steps_compiled(ref, gx_ref, gy_ref, features, weight, robust, None, steps, 0.0, work=work)
+    for got, expected in zip(compiled[:3], reference[:3]):
+        np.testing.assert_allclose(got, expected, rtol=2e-6, atol=1e-9)
+    assert np.abs(reference[0]).max() > 0.1  # the steps moved the tile
+    if robust:
+        np.testing.assert_array_equal(compiled[3], reference[3])  # 1 / (4.685 sigma), the medians exact
+    else:
+        assert compiled[3] is None and reference[3] is None
+    assert _residual_and_gradients(ref, gx_ref, gy_ref, features, weight, work[:6]) == np.sum(weight > 0)
+    gy_scan, gx_scan = central_gradient(features)
+    expected = [ref - features, 0.5 * (gx_scan + gx_ref), 0.5 * (gy_scan + gy_ref), gx_scan, gy_scan,
+                np.repeat(weight[..., None], 3, axis=-1)]
+    for got, want in zip(work[:6], expected):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_compiled_warp_steps_fail_as_numpy_does():
+    """Under 10 % weighted pixels, and a tile without structure (singular H): None from both."""
+    from paintscan_dask.kernels.registration import _warp_steps_compiled, _warp_steps_numpy
+
+    ref, gx_ref, gy_ref, features, weight = odd_warp_inputs(10)
+    sparse = np.zeros_like(weight)
+    sparse[:3] = 1  # 3 of 37 rows
+    flat = [np.zeros_like(a) for a in (ref, gx_ref, gy_ref, features)]
+    work = np.empty((11, *ref.shape), np.float32)
+    for case in ((ref, gx_ref, gy_ref, features, sparse), (*flat, weight)):
+        assert _warp_steps_numpy(*case, True, None, 3, 5e-3) is None
+        assert _warp_steps_compiled(*case, True, None, 3, 5e-3, work=work) is None
+
+
+def test_compiled_lk_translation_equals_numpy_on_an_odd_tile():
+    """A rotated, partly masked odd-shaped tile: the same shift to float32 rounding, the same convergence."""
+    colour = colour_field(200, 11)
+    bands = np.stack([colour, colour[::-1]])
+    ref, ref_w = prepare_features(bands[..., 61:106, 58:119], None)  # 45 x 61 px
+    scan, scan_w = prepare_features(bands[..., 40:131, 37:140], None)
+    scan_w[30:34, 40:47] = 0
+    angle = np.deg2rad(0.8)
+    matrix = np.array([[np.cos(angle), -np.sin(angle), 21 + 0.4], [np.sin(angle), np.cos(angle), 21 - 0.3]])
+    for linear_steps in (1, LK_LINEAR_STEPS):
+        compiled, q_compiled = lk_translation(ref, ref_w, scan, scan_w, matrix, linear_steps=linear_steps)
+        reference, q_reference = lk_translation(ref, ref_w, scan, scan_w, matrix, linear_steps=linear_steps,
+                                                compiled=False)
+        assert q_reference["converged"] and q_compiled["converged"]
+        np.testing.assert_allclose(compiled, reference, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(q_compiled["min_eig"], q_reference["min_eig"], rtol=1e-5)
+        np.testing.assert_allclose(q_compiled["rms"], q_reference["rms"], rtol=1e-5)
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 64, 1001, 4096])
+def test_radix_median_is_numpys(n):
+    from paintscan_dask.kernels._lucas_kanade_compiled import _median_of_nonnegative
+
+    rng = np.random.default_rng(n)
+    for values in (rng.random(n), np.abs(rng.standard_normal(n)) * 1e-4, rng.integers(0, 3, n),
+                   rng.random(n) ** 12, np.full(n, 0.25)):
+        values = np.asarray(values, np.float32)
+        got = _median_of_nonnegative(values)
+        assert np.float32(got) == np.median(values), (values, got)

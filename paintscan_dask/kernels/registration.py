@@ -25,10 +25,13 @@ doi:10.1023/B:VISI.0000011205.11775.fd.
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 
 from paintscan_dask.errors import RegistrationError
+from paintscan_dask.kernels._lucas_kanade_compiled import _lk_steps, _residual_and_gradients, _tukey_inv_scale
 from paintscan_dask.kernels.resampling import coverage
 from paintscan_dask.parameters import check_choice
 
@@ -195,7 +198,7 @@ def texture_strength(features, weight):
 
 
 def lk_translation(ref, ref_weight, scan, scan_weight, matrix, *, iterations=30, tol_px=5e-3, robust_after=3,
-                   linear_steps=LK_LINEAR_STEPS):
+                   linear_steps=LK_LINEAR_STEPS, compiled=True):
     """Robust multi-channel Lucas-Kanade: the shift ``v`` (px, reference frame) of one tile.
 
     The tile's reference pixel p is found in the scan window at ``matrix @ (p + v, 1)``.
@@ -217,6 +220,10 @@ def lk_translation(ref, ref_weight, scan, scan_weight, matrix, *, iterations=30,
         Robust steps per warp: after the first, the error is predicted as ``e - J dv`` (``J`` the
         warped scan's gradient) and reweighted, without resampling; a warp whose steps move the
         tile less than ``tol_px`` ends the iterations. 1: one step per warp.
+    compiled : bool
+        The steps of each warp (residual, gradients, weights and normal equations) in fused numba
+        loops that release the GIL (``_warp_steps_compiled``), with the float32 arithmetic of the
+        NumPy reference ``_warp_steps_numpy`` (``normal_equations``), which False runs.
 
     Returns
     -------
@@ -233,9 +240,10 @@ def lk_translation(ref, ref_weight, scan, scan_weight, matrix, *, iterations=30,
     scan_weight = np.asarray(scan_weight, np.float32)
     whole = bool(np.all(scan_weight == 1))  # the warped weight is then 1 everywhere (edges replicated)
     gy_ref, gx_ref = central_gradient(ref)
-    converged, h_mat, rms = False, np.zeros((2, 2)), np.nan
-    sigma = inv_scale = None
+    converged, h_mat, rms, inv_scale = False, np.zeros((2, 2)), np.nan, None
     ref_weight = ref_weight * coverage(matrix, slice(0, shape[0]), slice(0, shape[1]), scan.shape[:2], margin=3.0)
+    warp_steps = (functools.partial(_warp_steps_compiled, work=np.empty((11, *ref.shape), np.float32)) if compiled
+                  else _warp_steps_numpy)
     for it in range(iterations):
         m = matrix.copy()
         m[:, 2] += lin @ v
@@ -243,37 +251,82 @@ def lk_translation(ref, ref_weight, scan, scan_weight, matrix, *, iterations=30,
         weight = ref_weight if whole else ref_weight * (cv2.warpAffine(
             scan_weight, m, (shape[1], shape[0]), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_REPLICATE) > 0.999)
-        error = ref - features
-        gy_scan, gx_scan = central_gradient(features)
-        gx, gy = 0.5 * (gx_scan + gx_ref), 0.5 * (gy_scan + gy_ref)
-        used = weight > 0
-        if used.mean() < 0.1:
-            return failed
         robust = it >= robust_after
-        if robust and sigma is None:  # the scale is fixed once, after the least-squares steps
-            sigma = (1.4826 * np.median(np.abs(error[used]), axis=0) + 1e-6).astype(np.float32)
-        if robust and inv_scale is None:
-            inv_scale = np.broadcast_to(1 / (4.685 * sigma), error.shape).copy()
-        weight = np.repeat(weight[..., None], error.shape[-1], axis=-1)
-        dv = np.zeros(2)
-        for inner in range(linear_steps if robust else 1):
-            sums = normal_equations(error, gx, gy, weight, inv_scale if robust else None, gx_scan=gx_scan,
-                                    gy_scan=gy_scan, dv=dv)
-            h_mat = np.array([[sums[0], sums[1]], [sums[1], sums[2]]])
-            det = sums[0] * sums[2] - sums[1] * sums[1]
-            if not det > 0:  # H is positive semi-definite: singular, or NaN
-                return failed
-            step = np.array([sums[2] * sums[3] - sums[1] * sums[4], sums[0] * sums[4] - sums[1] * sums[3]]) / det
-            if inner == 0:
-                rms = float(np.sqrt(sums[5] / max(sums[6], 1e-9)))
-            dv += np.clip(step, -1.0, 1.0)
-            if np.max(np.abs(step)) < tol_px:
-                break
+        outcome = warp_steps(ref, gx_ref, gy_ref, features, weight, robust, inv_scale,
+                             linear_steps if robust else 1, tol_px)
+        if outcome is None:
+            return failed
+        dv, h_mat, rms, inv_scale = outcome
         v += dv
         if robust and np.max(np.abs(dv)) < tol_px:
             converged = True
             break
     return v, {"min_eig": float(np.linalg.eigvalsh(h_mat)[0]), "rms": rms, "converged": converged}
+
+
+def _warp_steps_numpy(ref, gx_ref, gy_ref, features, weight, robust, inv_scale, steps, tol_px):
+    """The Lucas-Kanade steps of one warp of ``lk_translation``, in NumPy: the reference of ``_warp_steps_compiled``.
+
+    Parameters
+    ----------
+    ref, gx_ref, gy_ref, features : (h, w, C) float32
+        The reference tile, its gradients (x, y) and the warped scan.
+    weight : (h, w) float32
+        The pixels' weights before the Tukey weights.
+    robust : bool
+        Tukey weights (else least squares).
+    inv_scale : (h, w, C) float32 or None
+        ``1 / (4.685 sigma)`` per channel; None: taken from this warp's residual if ``robust``.
+    steps : int
+        At most this many steps; fewer once one moves less than ``tol_px``.
+
+    Returns
+    -------
+    None if under 10 % of the pixels have weight or ``H`` is singular; else ``dv`` (2,) float64, the
+    steps' sum; ``H`` (2, 2) of the last step; the weighted RMS residual of the first step; ``inv_scale``.
+    """
+    error = ref - features
+    gy_scan, gx_scan = central_gradient(features)
+    gx, gy = 0.5 * (gx_scan + gx_ref), 0.5 * (gy_scan + gy_ref)
+    used = weight > 0
+    if used.mean() < 0.1:
+        return None
+    if robust and inv_scale is None:  # the scale is fixed once, after the least-squares steps
+        sigma = (1.4826 * np.median(np.abs(error[used]), axis=0) + 1e-6).astype(np.float32)
+        inv_scale = np.broadcast_to(1 / (4.685 * sigma), error.shape).copy()
+    weight = np.repeat(weight[..., None], error.shape[-1], axis=-1)
+    dv, rms = np.zeros(2), np.nan
+    for inner in range(steps):
+        sums = normal_equations(error, gx, gy, weight, inv_scale if robust else None, gx_scan=gx_scan,
+                                gy_scan=gy_scan, dv=dv)
+        det = sums[0] * sums[2] - sums[1] * sums[1]
+        if not det > 0:  # H is positive semi-definite: singular, or NaN
+            return None
+        step = np.array([sums[2] * sums[3] - sums[1] * sums[4], sums[0] * sums[4] - sums[1] * sums[3]]) / det
+        if inner == 0:
+            rms = float(np.sqrt(sums[5] / max(sums[6], 1e-9)))
+        dv += np.clip(step, -1.0, 1.0)
+        if np.max(np.abs(step)) < tol_px:
+            break
+    return dv, np.array([[sums[0], sums[1]], [sums[1], sums[2]]]), rms, inv_scale
+
+
+def _warp_steps_compiled(ref, gx_ref, gy_ref, features, weight, robust, inv_scale, steps, tol_px, *, work):
+    """``_warp_steps_numpy`` in compiled loops, in ``work`` (11, h, w, C) float32, which one tile's warps reuse.
+
+    The same float32 arithmetic per element and float32 BLAS dot products (``sdot``, as NumPy's ``@``)
+    for the sums, but the sum of the weights (the RMS residual's denominator), which is float64 in
+    another order.
+    """
+    if _residual_and_gradients(ref, gx_ref, gy_ref, features, weight, work[:6]) / weight.size < 0.1:
+        return None
+    if robust and inv_scale is None:
+        inv_scale = _tukey_inv_scale(work[0], weight)
+    ok, dv, h_sums, rms = _lk_steps(work[:6], inv_scale if robust else np.empty((0, 0, 0), np.float32), steps,
+                                    tol_px, work[6:])
+    if not ok:
+        return None
+    return dv, np.array([[h_sums[0], h_sums[1]], [h_sums[1], h_sums[2]]]), rms, inv_scale
 
 
 def normal_equations(error, gx, gy, weight, inv_scale=None, *, gx_scan=None, gy_scan=None, dv=(0.0, 0.0)):
