@@ -18,8 +18,10 @@ that looks finished. Failures are sorted into the user's (``StageError``, exit 2
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import errno
+import gc
 import hashlib
 import json
 import logging
@@ -412,6 +414,21 @@ def _run_stage(step: Step, scanset: ScanSet, archive: Path, progress) -> None:
     seconds = round(time.perf_counter() - start, 3)
     _record(archive, step.stage, status="complete", seconds=seconds, finished=archive_io.now_iso())
     log.info("%s: done in %.1f s", step.stage, seconds)
+    _return_free_memory()
+
+
+def _return_free_memory() -> None:
+    """Give the free memory of this process's heap back to the system (glibc's ``malloc_trim``).
+
+    glibc keeps freed blocks under its adaptive mmap threshold (up to 32 MiB) for reuse, so a stage
+    would otherwise start from the high-water mark of the stages before it: at 8192 px the estimate
+    stage reached 1.75 GiB after register, 1.36 GiB in a process of its own. Elsewhere, nothing.
+    """
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
 
 
 def run(scanset_path, archive, *, workflow: Workflow | None = None, stages=None, redo_from: str | None = None,

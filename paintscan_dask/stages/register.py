@@ -217,7 +217,6 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None
                                     f"ratio test (--set register.ratio=0.8)") from None
         coarse = compose_affines(to_full, compose_affines(coarse_down, to_down))
         margin = int(np.ceil(6 + 2 * factor))
-        windows = {}
         affine = coarse
         for _ in range(passes):
             on_scan, boxes = [], []
@@ -226,21 +225,19 @@ def register_archive(archive, *, reference_index=0, sift_size=1024, tile_px=None
                 if np.any(lo < 0) or hi[0] > src.cols or hi[1] > src.rows:
                     continue  # the tile does not lie wholly on this scan
                 on_scan.append(i)
-                if i not in windows:
-                    boxes.append((i, (lo[1], hi[1], lo[0], hi[0])))
-            for k, bands, wsat, origin in src.windows(j, [box for _, box in boxes]):
-                windows[boxes[k][0]] = (*prepare_features(bands, wsat, dark=dark), origin)
-            centres, found = [], []
-            for i in on_scan:
-                r, c, feat_t, w_t, _ = tiles[i]
-                scan_f, scan_w, (wr, wc) = windows[i]
+                boxes.append((lo[1], hi[1], lo[0], hi[0]))
+            centres = np.array([[c + (tile_px - 1) / 2, r + (tile_px - 1) / 2] for r, c, *_ in
+                                (tiles[i] for i in on_scan)], float).reshape(-1, 2)
+            found = np.full(centres.shape, np.nan)
+            # each window is aligned as it is read and then dropped: the memory of one chunk row, not of every tile
+            for k, bands, wsat, (wr, wc) in src.windows(j, boxes):
+                r, c, feat_t, w_t, _ = tiles[on_scan[k]]
+                scan_f, scan_w = prepare_features(bands, wsat, dark=dark)
                 local = compose_affines(affine, np.array([[1.0, 0, c], [0, 1.0, r]]))
                 local[:, 2] -= (wc, wr)
                 v, q = lk_translation(feat_t, w_t, scan_f, scan_w, local)
-                centre = np.array([c + (tile_px - 1) / 2, r + (tile_px - 1) / 2])
-                centres.append(centre)
-                found.append(affine[:, :2] @ (centre + v) + affine[:, 2] if q["converged"] else [np.nan] * 2)
-            centres, found = np.array(centres, float).reshape(-1, 2), np.array(found, float).reshape(-1, 2)
+                if q["converged"]:
+                    found[k] = affine[:, :2] @ (centres[k] + v) + affine[:, 2]
             if np.isfinite(found).all(axis=1).sum() < 6:
                 raise RegistrationError(f"direction {src.directions[j]:g}: fewer than 6 of {len(tiles)} tiles "
                                         f"aligned; try smaller tiles (--set register.tile_px=64)")
