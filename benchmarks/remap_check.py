@@ -105,7 +105,7 @@ def main(argv=None):
 
 def _compiled(planes, matrix):
     out = np.empty((planes.shape[0], SIDE, SIDE), np.float32)
-    bilinear_planes(np.ascontiguousarray(planes), np.asarray(matrix, np.float64), out, finite=True)
+    bilinear_planes(np.ascontiguousarray(planes), np.asarray(matrix, np.float64), np.zeros(4), out, finite=True)
     return out
 
 

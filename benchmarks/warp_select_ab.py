@@ -57,10 +57,9 @@ def kernels(archive):
     windows = []
     for j, affine in enumerate(affines):
         w0, w1, v0, v1 = resampling.source_window(affine, *block, scan, resampling.SUPPORT_PX["linear"] + 1)
-        matrix = np.array(affine, float)
-        matrix[:, 2] += matrix[:, :2] @ [c0, r0] - [v0, w0]
+        origin = (r0, c0, w0, v0)
         white_window = (white[j] if white.ndim == 5 else white)[..., w0:w1, v0:v1]
-        windows.append((raw[j, :, :, w0:w1, v0:v1], white_window, signal, matrix, affine, *block, scan))
+        windows.append((raw[j, :, :, w0:w1, v0:v1], white_window, signal, origin, affine, *block, scan))
     new_block = warp._block_function(path, affines, signal, scan, "linear", warp.DEFAULT_DTYPE, "warped")
     location = {None: {"array-location": [(0, len(affines)), (0, len(signal)), (0, 4), (r0, r0 + BLOCK),
                                           (c0, c0 + BLOCK)]}}

@@ -224,9 +224,8 @@ def test_one_pass_bilinear_warp_is_the_separate_steps_bit_for_bit(angle, monkeyp
     affine = placement_affine(angle, (4.3, -2.6), (cols / 2, rows / 2))
     block = slice(2, 41), slice(-3, 50)  # reaches past the scan: uncovered pixels and clamped positions
     r0, r1, c0, c1 = source_window(affine, *block, (rows, cols), 2)
-    matrix = np.array(affine, float)
-    matrix[:, 2] += matrix[:, :2] @ [block[1].start, block[0].start] - [c0, r0]
-    args = (counts[..., r0:r1, c0:c1], white[..., r0:r1, c0:c1], signal(), matrix, affine, *block, (rows, cols))
+    origin = (block[0].start, block[1].start, r0, c0)
+    args = (counts[..., r0:r1, c0:c1], white[..., r0:r1, c0:c1], signal(), origin, affine, *block, (rows, cols))
     expected_rho, expected_saturated = resampling.warp_steps(*args, kernel="linear")
     for tile in (512, 16):  # one tile; ragged tiles (39 = 2 x 16 + 7 rows)
         monkeypatch.setattr(resampling, "WARP_TILE", tile)
@@ -255,3 +254,29 @@ def test_warp_does_not_depend_on_the_chunking_with_1_px_last_chunks(tmp_path):
         np.testing.assert_array_equal(cube.compute(), whole)
         np.testing.assert_array_equal(saturated_cube(archive, chunk=chunk).compute(), whole_saturated)
     assert whole_saturated[1].any() and whole_saturated[2].any() and np.isnan(whole[1]).any()
+
+
+def test_a_pixel_has_one_source_position_whatever_block_and_window_hold_it():
+    """The position of a painting pixel in the scan, float64, from two blocks and windows that hold it (the
+    windows start before it): they differ by exactly the windows' integer offset, while a matrix shifted
+    to each block's origin rounds differently."""
+    from paintscan_dask.kernels.resampling import NO_ORIGIN, source_position
+
+    rng = np.random.default_rng(11)
+    affine = placement_affine(37.3, (2.17, -1.93), (4000.3, 3000.7))
+    r, c = rng.integers(0, 8192, (2, 20000)).astype(float)
+    y, x = source_position(affine, np.asarray(NO_ORIGIN, float), r, c)
+    a, b = (np.array([*rng.integers(0, 4096, 2), *rng.integers(0, 2048, 2)], float) for _ in range(2))
+    on = (y >= max(a[2], b[2])) & (x >= max(a[3], b[3]))
+    r, c, y, x = r[on], c[on], y[on], x[on]
+    assert on.sum() > 5000
+    ya, xa = source_position(affine, a, r - a[0], c - a[1])
+    yb, xb = source_position(affine, b, r - b[0], c - b[1])
+    np.testing.assert_array_equal(ya + a[2], y)
+    np.testing.assert_array_equal(yb + b[2], y)
+    np.testing.assert_array_equal(xa + a[3], x)
+    np.testing.assert_array_equal(xb + b[3], x)
+    folded = np.array(affine, float)  # the block's and the window's origins folded into the matrix
+    folded[:, 2] += folded[:, :2] @ a[[1, 0]] - a[[3, 2]]
+    y_folded = folded[1, 0] * (c - a[1]) + folded[1, 1] * (r - a[0]) + folded[1, 2]
+    assert np.any(y_folded != ya)  # which the test tells apart

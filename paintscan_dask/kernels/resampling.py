@@ -28,7 +28,8 @@ positions relative to the window a chunk reads, so the same pixel from two windo
 to 2.2e-5 on values in [0, 1] (2.9e-5 from ``map_coordinates``), for 15 % less time than the
 compiled ``bilinear_planes`` (4.9 against 5.7 ns per sample, one thread; ``benchmarks/remap_check.py``).
 ``"linear"`` runs the compiled ``bilinear_planes`` / ``bilinear_warp``, the same arithmetic as
-``map_coordinates(order=1)``, whose values do not depend on the chunking."""
+``map_coordinates(order=1)``; every block takes a pixel's position from the direction's affine
+(``source_position``), so the values do not depend on the chunking, bit for bit."""
 SUPPORT_PX = {"linear": 1, "cubic": 12, "quintic": 16}
 """Margin (px) read around a window: the kernel's reach, or for the splines the decay of
 their prefilter (pole 0.27 for cubic: 0.27^12 < 1e-6), so that chunks agree to float32."""
@@ -129,30 +130,50 @@ def _coverage(affine, r0, c0, y_max, x_max, low, out):
             out[i, j] = (x >= low) & (x <= x_max) & (y >= low) & (y <= y_max)
 
 
-def resample(values, matrix, shape, *, kernel=DEFAULT_KERNEL):
+NO_ORIGIN = (0, 0, 0, 0)
+"""``origin`` of a ``matrix`` that maps the output's own pixels to the input's (``source_position``)."""
+
+
+def source_position(matrix, origin, r, c):
+    """Input position (y, x) of output pixel (r, c): ``matrix @ (c + oc, r + or, 1) - (wc, wr)``.
+
+    ``origin`` = (or, oc, wr, wc): where the output block starts in the frame ``matrix`` maps from, and
+    the input window in the frame it maps to (integers). With ``matrix`` a direction's affine, a
+    painting pixel gets the same float64 position from every block and window that hold it (the
+    subtraction of an integer window origin is exact), so the warp does not depend on the chunking.
+    """
+    y = matrix[1, 0] * (c + origin[1]) + matrix[1, 1] * (r + origin[0]) + matrix[1, 2] - origin[2]
+    x = matrix[0, 0] * (c + origin[1]) + matrix[0, 1] * (r + origin[0]) + matrix[0, 2] - origin[3]
+    return y, x
+
+
+_source_position = numba.njit(nogil=True, cache=True, error_model="numpy")(source_position)
+
+
+def resample(values, matrix, shape, *, kernel=DEFAULT_KERNEL, origin=NO_ORIGIN):
     """Resample planes ``values`` (..., h, w) at ``matrix`` (output pixel (x, y) -> input pixel), float32.
 
-    Source positions are computed in float64; outside the input, the nearest edge value; NaN reads 0
-    (``np.nan_to_num``). ``"linear"`` runs ``bilinear_planes``, the splines
-    ``scipy.ndimage.map_coordinates`` (``resample_ndimage``).
+    Source positions (``source_position`` with ``origin``) are computed in float64; outside the input,
+    the nearest edge value; NaN reads 0 (``np.nan_to_num``). ``"linear"`` runs ``bilinear_planes``, the
+    splines ``scipy.ndimage.map_coordinates`` (``resample_ndimage``).
     """
     if kernel != "linear":
-        return resample_ndimage(values, matrix, shape, kernel=kernel)
+        return resample_ndimage(values, matrix, shape, kernel=kernel, origin=origin)
     lead = values.shape[:-2]
     flat = np.ascontiguousarray(values, dtype=np.float32).reshape(-1, *values.shape[-2:])
     out = np.empty((flat.shape[0],) + tuple(shape), np.float32)
-    bilinear_planes(flat, np.asarray(matrix, dtype=np.float64), out, finite=bool(np.isfinite(flat).all()))
+    bilinear_planes(flat, np.asarray(matrix, dtype=np.float64), np.asarray(origin, np.float64), out,
+                    finite=bool(np.isfinite(flat).all()))
     return out.reshape(*lead, *shape)
 
 
-def resample_ndimage(values, matrix, shape, *, kernel=DEFAULT_KERNEL):
+def resample_ndimage(values, matrix, shape, *, kernel=DEFAULT_KERNEL, origin=NO_ORIGIN):
     """``resample`` by ``scipy.ndimage.map_coordinates`` (spline order ``KERNELS[kernel]``, mode "nearest"):
     the reference of ``bilinear_planes`` and the path of the spline kernels."""
     lead = values.shape[:-2]
     flat = np.asarray(values, dtype=np.float64).reshape(-1, *values.shape[-2:])
     r, c = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float64)
-    coords = np.stack([matrix[1, 0] * c + matrix[1, 1] * r + matrix[1, 2],
-                       matrix[0, 0] * c + matrix[0, 1] * r + matrix[0, 2]])
+    coords = np.stack(source_position(np.asarray(matrix, np.float64), np.asarray(origin, np.float64), r, c))
     out = [ndimage.map_coordinates(np.nan_to_num(plane), coords, order=KERNELS[kernel], mode="nearest")
            for plane in flat]
     return np.stack(out).astype(np.float32).reshape(*lead, *shape)
@@ -171,11 +192,10 @@ def finite_value(v):
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def _bilinear_footprint(matrix, r, c, h, w):
+def _bilinear_footprint(matrix, origin, r, c, h, w):
     """Neighbours (i0, j0, i1, j1) and weights (wy0, wx0, wy1, wx1) of output pixel (c, r) in an (h, w) input:
     ``map_coordinates(order=1, mode="nearest")``'s arithmetic (``bilinear_planes``)."""
-    y = matrix[1, 0] * c + matrix[1, 1] * r + matrix[1, 2]
-    x = matrix[0, 0] * c + matrix[0, 1] * r + matrix[0, 2]
+    y, x = _source_position(matrix, origin, float(r), float(c))
     y = min(max(y, 0.0), h - 1.0)
     x = min(max(x, 0.0), w - 1.0)
     y0, x0 = np.floor(y), np.floor(x)
@@ -186,11 +206,11 @@ def _bilinear_footprint(matrix, r, c, h, w):
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def bilinear_planes(planes, matrix, out, finite=False):
+def bilinear_planes(planes, matrix, origin, out, finite=False):
     """Bilinear resampling of ``planes`` (n, h, w) float32 into ``out`` (n, rows, cols) float32.
 
-    Output pixel (c, r) reads input position ``x = m00 c + m01 r + m02``, ``y = m10 c + m11 r + m12``
-    (float64), clamped to the outer pixel centres; the value is ``sum w_y w_x v`` over the four
+    Output pixel (c, r) reads input position ``source_position(matrix, origin, r, c)`` (float64),
+    clamped to the outer pixel centres; the value is ``sum w_y w_x v`` over the four
     neighbours (indices clamped to the input), in float64, with ``v`` the ``np.nan_to_num`` of the
     input (``finite=True`` promises that there is nothing to replace). The same arithmetic, in the same
     order, as ``ndimage.map_coordinates(order=1, mode="nearest")``, whose result it reproduces bit for
@@ -201,7 +221,7 @@ def bilinear_planes(planes, matrix, out, finite=False):
     rows, cols = out.shape[1], out.shape[2]
     for r in range(rows):
         for c in range(cols):
-            i0, j0, i1, j1, wy0, wx0, wy1, wx1 = _bilinear_footprint(matrix, r, c, h, w)
+            i0, j0, i1, j1, wy0, wx0, wy1, wx1 = _bilinear_footprint(matrix, origin, r, c, h, w)
             for p in range(n):
                 v00, v01, v10, v11 = planes[p, i0, j0], planes[p, i0, j1], planes[p, i1, j0], planes[p, i1, j1]
                 if not finite:
@@ -242,29 +262,29 @@ def warp_block(raw, white, signal, affine, rows, cols, scan_shape, *, kernel=DEF
         return np.full((n_lamp, 3) + shape, np.nan, np.float32), np.zeros((n_lamp,) + shape, bool)
     r0, r1, c0, c1 = window
     counts, white_counts = raw(r0, r1, c0, c1), white(r0, r1, c0, c1)
-    matrix = np.array(affine, dtype=np.float64)
-    matrix[:, 2] += matrix[:, :2] @ [cols.start, rows.start] - [c0, r0]
+    origin = (rows.start, cols.start, r0, c0)
     if kernel != "linear":
-        return warp_steps(counts, white_counts, signal, matrix, affine, rows, cols, scan_shape, kernel=kernel)
-    return bilinear_warp(counts, white_counts, signal, matrix, affine, rows, cols, scan_shape)
+        return warp_steps(counts, white_counts, signal, origin, affine, rows, cols, scan_shape, kernel=kernel)
+    return bilinear_warp(counts, white_counts, signal, origin, affine, rows, cols, scan_shape)
 
 
-def warp_steps(counts, white, signal, matrix, affine, rows, cols, scan_shape, *, kernel=DEFAULT_KERNEL):
+def warp_steps(counts, white, signal, origin, affine, rows, cols, scan_shape, *, kernel=DEFAULT_KERNEL):
     """``warp_block`` on its scan window in separate steps: ``white_normalise``, ``resample`` of the values
     and of the full-scale mask, ``coverage``. The path of the splines and the reference of ``bilinear_warp``.
 
-    ``counts``, ``white`` (L, 3, h, w): the window of the scan and of the white paper; ``matrix`` (2, 3):
-    block pixel -> window pixel; the other parameters are ``warp_block``'s.
+    ``counts``, ``white`` (L, 3, h, w): the window of the scan and of the white paper; ``origin``:
+    (block row, block col, window row, window col) of ``source_position`` with the ``affine``; the other
+    parameters are ``warp_block``'s.
     """
     shape = (rows.stop - rows.start, cols.stop - cols.start)
-    values = resample(white_normalise(counts, white, signal), matrix, shape, kernel=kernel)
+    values = resample(white_normalise(counts, white, signal), affine, shape, kernel=kernel, origin=origin)
     full = (np.asarray(counts) >= FULL_SCALE).any(axis=1).astype(np.float32)
-    touched = resample(full, matrix, shape, kernel="linear") > SATURATED_WEIGHT
+    touched = resample(full, affine, shape, kernel="linear", origin=origin) > SATURATED_WEIGHT
     inside = coverage(affine, rows, cols, scan_shape)
     return np.where(inside, values, np.float32(np.nan)), touched & inside
 
 
-def bilinear_warp(counts, white, signal, matrix, affine, rows, cols, scan_shape):
+def bilinear_warp(counts, white, signal, origin, affine, rows, cols, scan_shape):
     """``warp_steps`` with the linear kernel in one compiled pass, bit for bit (``tests/test_warp.py``).
 
     The block is done in tiles of ``WARP_TILE`` px. For each, the window pixels its bilinear
@@ -283,7 +303,7 @@ def bilinear_warp(counts, white, signal, matrix, affine, rows, cols, scan_shape)
     saturated = np.empty((n_lamp,) + shape, bool)
     counts = np.asarray(counts)
     white = np.broadcast_to(white, counts.shape)  # as ``white_normalise`` broadcasts
-    _warp_tiles(counts, white, np.asarray(signal, np.float32), np.asarray(matrix, np.float64),
+    _warp_tiles(counts, white, np.asarray(signal, np.float32), np.asarray(origin, np.float64),
                 np.asarray(affine, np.float64), rows.start, cols.start, float(scan_shape[0] - 1),
                 float(scan_shape[1] - 1), FULL_SCALE, SATURATED_WEIGHT, WARP_TILE, rho, saturated)
     return rho, saturated
@@ -297,12 +317,12 @@ lamps). Measured side by side on the windows of the central 512 px block of a 10
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def _warp_tiles(counts, white, signal, matrix, affine, r0, c0, y_last, x_last, full_scale, saturated_weight, tile,
+def _warp_tiles(counts, white, signal, origin, affine, r0, c0, y_last, x_last, full_scale, saturated_weight, tile,
                 rho, saturated):
     n_lamp, n_channel, h, w = counts.shape
     rows, cols = rho.shape[2], rho.shape[3]
-    box_rows = int((abs(matrix[1, 0]) + abs(matrix[1, 1])) * tile) + 6
-    box_cols = int((abs(matrix[0, 0]) + abs(matrix[0, 1])) * tile) + 6
+    box_rows = int((abs(affine[1, 0]) + abs(affine[1, 1])) * tile) + 6
+    box_cols = int((abs(affine[0, 0]) + abs(affine[0, 1])) * tile) + 6
     buffer = np.empty((min(box_rows, h), min(box_cols, w), n_lamp * (n_channel + 1)), np.float32)
     for tr in range(0, rows, tile):
         for tc in range(0, cols, tile):
@@ -310,8 +330,7 @@ def _warp_tiles(counts, white, signal, matrix, affine, r0, c0, y_last, x_last, f
             y_low, y_high, x_low, x_high = np.inf, -np.inf, np.inf, -np.inf
             for r in (tr, tr1 - 1):
                 for c in (tc, tc1 - 1):
-                    y = matrix[1, 0] * c + matrix[1, 1] * r + matrix[1, 2]
-                    x = matrix[0, 0] * c + matrix[0, 1] * r + matrix[0, 2]
+                    y, x = _source_position(affine, origin, float(r), float(c))
                     y_low, y_high = min(y_low, y), max(y_high, y)
                     x_low, x_high = min(x_low, x), max(x_high, x)
             i0 = min(max(int(np.floor(y_low)) - 1, 0), h - 1)
@@ -319,7 +338,7 @@ def _warp_tiles(counts, white, signal, matrix, affine, r0, c0, y_last, x_last, f
             i1 = min(max(int(np.ceil(y_high)) + 2, i0 + 1), h)
             j1 = min(max(int(np.ceil(x_high)) + 2, j0 + 1), w)
             _interleave(counts, white, signal, full_scale, i0, i1, j0, j1, buffer)
-            _bilinear_interleaved(buffer, i0, j0, h, w, matrix, affine, r0, c0, tr, tr1, tc, tc1, y_last, x_last,
+            _bilinear_interleaved(buffer, i0, j0, h, w, origin, affine, r0, c0, tr, tr1, tc, tc1, y_last, x_last,
                                   saturated_weight, rho, saturated)
 
 
@@ -351,7 +370,7 @@ def _interleave(counts, white, signal, full_scale, i0, i1, j0, j1, planes):
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def _bilinear_interleaved(planes, i_origin, j_origin, h, w, matrix, affine, r0, c0, tr, tr1, tc, tc1, y_last, x_last,
+def _bilinear_interleaved(planes, i_origin, j_origin, h, w, origin, affine, r0, c0, tr, tr1, tc, tc1, y_last, x_last,
                           saturated_weight, rho, saturated):
     """``bilinear_planes``'s arithmetic for the block's output rows tr:tr1, cols tc:tc1 from the pixel-interleaved
     ``planes`` of window rows/cols from (i_origin, j_origin) of an (h, w) window; ``coverage``'s test."""
@@ -364,7 +383,7 @@ def _bilinear_interleaved(planes, i_origin, j_origin, h, w, matrix, affine, r0, 
             ya = affine[1, 0] * (c0 + c) + affine[1, 1] * (r0 + r) + affine[1, 2]
             xa = affine[0, 0] * (c0 + c) + affine[0, 1] * (r0 + r) + affine[0, 2]
             inside[c - tc] = (xa >= 0.0) & (xa <= x_last) & (ya >= 0.0) & (ya <= y_last)
-            i0, j0, i1, j1, wy0, wx0, wy1, wx1 = _bilinear_footprint(matrix, r, c, h, w)
+            i0, j0, i1, j1, wy0, wx0, wy1, wx1 = _bilinear_footprint(affine, origin, r, c, h, w)
             i0, j0, i1, j1 = i0 - i_origin, j0 - j_origin, i1 - i_origin, j1 - j_origin
             v00, v01, v10, v11, t = planes[i0, j0], planes[i0, j1], planes[i1, j0], planes[i1, j1], row[c - tc]
             for p in range(n):
