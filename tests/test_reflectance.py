@@ -538,6 +538,20 @@ def test_numpy_local_rows_change_by_float32_rounding_with_the_batch(H, small_pri
     assert_equal_to_rounding(local._local_rows(rho, noise, ix), whole)
 
 
+def test_compiled_local_rows_run_in_one_memory_layout(H, small_prior):
+    """Fortran-ordered rows (a transposed block) reach the compiled kernel C-ordered: numba compiles one version."""
+    rng = np.random.default_rng(3)
+    rho = (reflectance_set("nist-cqs")[rng.integers(0, 15, 50)] @ H.T).T.copy().T  # (P, 6), Fortran order
+    noise = np.asfortranarray(np.full_like(rho, 1e-4))
+    assert rho.flags.f_contiguous and not rho.flags.c_contiguous
+    estimate = local.local_wiener(rho, H, small_prior, noise)
+    np.testing.assert_array_equal(estimate, local.local_wiener(np.ascontiguousarray(rho), H, small_prior,
+                                                               np.ascontiguousarray(noise)))
+    from paintscan_dask.kernels._local_wiener_compiled import _local_rows_kernel
+
+    assert {signature[0].layout for signature in _local_rows_kernel.signatures} == {"C"}
+
+
 def test_local_wiener_far_from_the_prior_stays_finite(H):
     prior = default_prior()
     rho = reflectance_set("colorchecker")[:4] @ H.T

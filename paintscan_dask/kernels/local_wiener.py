@@ -355,6 +355,8 @@ def _local_rows_compiled(r, noise, ix: _LocalIndex):
     cell comes from ``_nearest_cells``. Rows whose system is not numerically positive definite
     go to ``_local_rows`` (its pseudo-inverse).
     """
+    # one memory layout, so that numba compiles the kernel once (a Fortran-ordered copy cost a second 5 s compile)
+    r, noise = np.ascontiguousarray(r, np.float64), np.ascontiguousarray(noise, np.float64)
     P, b = r.shape
     z = r @ ix.L
     cell, delta = _nearest_cells(z, ix)
