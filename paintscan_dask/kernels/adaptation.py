@@ -111,25 +111,39 @@ def _posterior_sd_numpy(H, covariance, noise_rows, wavelength_index=slice(None))
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
 def _posterior_sd_rows(G, HSH, prior_var, noise_rows, out):
+    """Per pixel: Cholesky ``L L^T = HSH + diag(noise)``, then ``Y = L^-1 G`` by forward substitution,
+    all k columns at once (a loop that vectorises, with the reciprocals of L's diagonal), and
+    ``out = sqrt(prior_var - sum_i Y_i^2)``."""
     b, k = G.shape
     L = np.empty((b, b))
-    y = np.empty(b)
+    inverse = np.empty(b)
+    Y = np.empty((b, k))
+    reduction = np.empty(k)
     for p in range(noise_rows.shape[0]):
-        for i in range(b):  # Cholesky of HSH + diag(noise): L L^T
+        for i in range(b):
             for j in range(i + 1):
                 acc = HSH[i, j] + (noise_rows[p, i] if i == j else 0.0)
                 for m in range(j):
                     acc -= L[i, m] * L[j, m]
-                L[i, j] = np.sqrt(max(acc, 1e-300)) if i == j else acc / L[j, j]
-        for c in range(k):  # diag(G^T A^-1 G) = |L^-1 G_c|^2
-            red = 0.0
-            for i in range(b):
-                acc = G[i, c]
-                for m in range(i):
-                    acc -= L[i, m] * y[m]
-                y[i] = acc / L[i, i]
-                red += y[i] * y[i]
-            out[p, c] = np.sqrt(max(prior_var[c] - red, 0.0))
+                if i == j:
+                    L[i, i] = np.sqrt(max(acc, 1e-300))
+                    inverse[i] = 1.0 / L[i, i]
+                else:
+                    L[i, j] = acc * inverse[j]
+        for c in range(k):
+            reduction[c] = 0.0
+        for i in range(b):
+            for c in range(k):
+                Y[i, c] = G[i, c]
+            for m in range(i):
+                l_im = L[i, m]
+                for c in range(k):
+                    Y[i, c] -= l_im * Y[m, c]
+            for c in range(k):
+                Y[i, c] *= inverse[i]
+                reduction[c] += Y[i, c] * Y[i, c]
+        for c in range(k):
+            out[p, c] = np.sqrt(max(prior_var[c] - reduction[c], 0.0))
 
 
 def coverage_scale(errors, sd) -> float:
