@@ -183,14 +183,14 @@ def test_median_over_directions_is_nanmedian():
 
 def _fit_inputs(shape=(23, 37), seed=5):
     """One lamp's intensity (8, P), light (8, 3), usable (8, P) and limit (P,) of a spoiled scene."""
-    from paintscan_dask.kernels.selection import intensity_and_usable
+    from paintscan_dask.kernels._selection_compiled import lamp_observations
 
     light = lights((0.0, 180.0))
     aligned, _, _ = scene(light, shape=shape, seed=seed)
     aligned[3, 1, :, 2:6, 4:9] = np.nan  # uncovered: fewer usable observations, fewer trios
-    intensity, valid = intensity_and_usable(aligned)
+    intensity, valid = lamp_observations(aligned, dark=0.0)
     limit = 8.0 * np.random.default_rng(seed).uniform(0.004, 0.03, intensity.shape[-1])
-    return intensity[:, 1], light[:, 1], valid[:, 1], limit
+    return intensity[1], light[:, 1], valid[1], limit
 
 
 def test_compiled_consensus_fit_equals_numpy():
@@ -248,19 +248,130 @@ def test_compiled_trimmed_residuals_of_black_pixels_equal_numpy():
     assert residual[0, 3] > 1e300
 
 
-@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
-def test_intensity_and_usable_is_nansum_and_usable(dtype):
-    from paintscan_dask.kernels.selection import intensity_and_usable, usable
+def _block(shape, dtype=np.float32, seed=2):
+    """A spoiled two-lamp block (8, 2, 3, *shape) with uncovered (NaN, inf), saturated and black pixels."""
+    light = lights((0.0, 180.0))
+    aligned, _, _ = scene(light, shape=shape, seed=seed)
+    rng = np.random.default_rng(seed)
+    aligned[rng.random(aligned.shape) < 0.03] = np.nan
+    aligned[0, 1, 2, 0, 0] = np.inf
+    aligned[:, :, :, -1, -1] = 0.0  # black paint
+    aligned[:3, :, :, 0, -1] = np.nan  # uncovered in 3 directions
+    saturated = rng.random((8, 2) + shape) > 0.95
+    return aligned.astype(dtype), light, saturated
 
-    rng = np.random.default_rng(2)
-    aligned = rng.uniform(0, 20, (8, 2, 3, 13, 19)).astype(dtype)
-    aligned[1, 0, 2, 3, 4], aligned[2, 1, 0, 5, 5] = np.nan, np.inf
-    saturated = rng.random((8, 2, 13, 19)) > 0.9
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
+@pytest.mark.parametrize("shape", [(13, 19), (1, 1), (3, 7)])
+def test_lamp_observations_equal_numpy(dtype, shape):
+    from paintscan_dask.kernels._selection_compiled import lamp_observations, observations_reference
+
+    aligned, _, saturated = _block(shape, dtype)
     for sat in (None, saturated):
-        intensity, valid = intensity_and_usable(aligned, sat)
-        np.testing.assert_array_equal(intensity, np.nansum(aligned.astype(np.float64), axis=2).reshape(8, 2, -1))
-        np.testing.assert_array_equal(valid, usable(aligned, sat).reshape(8, 2, -1))
-        assert not valid[1, 0, 3 * 19 + 4] and not valid[2, 1, 5 * 19 + 5]
+        intensity, valid = lamp_observations(aligned, sat, dark=0.25)
+        expected_intensity, expected_valid = observations_reference(aligned, sat, dark=0.25)
+        np.testing.assert_array_equal(intensity, expected_intensity)
+        np.testing.assert_array_equal(valid, expected_valid)
+        assert not valid[1, 0, 0]  # inf
+    if shape == (13, 19):  # the dark test and the saturated ones drop observations
+        assert (lamp_observations(aligned, dark=0.25)[1] != lamp_observations(aligned, dark=0.0)[1]).any()
+        assert (lamp_observations(aligned, saturated, dark=0.0)[1] != lamp_observations(aligned, dark=0.0)[1]).any()
+
+
+@pytest.mark.parametrize("shape", [(13, 19), (1, 1), (3, 7), (17, 300)])
+def test_scatter_residuals_equal_trimmed_residuals_and_median(shape):
+    """Bit for bit the per-lamp ``trimmed_residuals_numba`` (its compiled residuals where it keeps them), then
+    the median over directions and lamps, and ``least_squares_numba`` over everything usable; with the
+    NumPy redo, ``local_scatter`` is that median's, filtered."""
+    from paintscan_dask.kernels import lambertian_fit
+    from paintscan_dask.kernels._selection_compiled import lamp_observations, scatter_residuals
+    from paintscan_dask.kernels.selection import local_scatter, median_filter_numba
+
+    aligned, light, saturated = _block(shape)
+    intensity, valid = lamp_observations(aligned, saturated, dark=0.25)
+    per_pixel, residual, unsure = scatter_residuals(intensity, light, valid, trim=2, tol=lambertian_fit.UNSURE)
+    trimmed = [lambertian_fit.trimmed_residuals_numba(intensity[k], light[:, k], valid[k], trim=2) for k in range(2)]
+    expected = 1.4826 * median_over_directions(*map(np.concatenate, zip(*trimmed)))
+    np.testing.assert_array_equal(per_pixel[~unsure], expected[~unsure])
+    assert unsure.sum() <= 1  # the black pixel: an exact tie
+    floor = 0.004
+    scale, _ = local_scatter(intensity, light, valid, shape, floor=floor, size=5)
+    filled = np.where(np.isfinite(expected), expected, floor).reshape(shape)
+    np.testing.assert_array_equal(scale, np.maximum(median_filter_numba(filled, 5), floor).reshape(-1))
+    for k in range(2):
+        np.testing.assert_array_equal(residual[k], lambertian_fit.least_squares_numba(intensity[k], light[:, k], valid[k]))
+    assert np.isnan(per_pixel).any() == (valid.sum(axis=(0, 1)) == 0).any()
+    near = scatter_residuals(intensity, light, valid, trim=2, tol=0.05)[2]
+    assert near.any() and (near.size == 1 or not near.all())
+
+
+def _sequential_trio_consensus(intensity, usable, limit, light, trios, inverses, tol):
+    """The trio consensus tested one residual at a time, in plain Python: ``_trio_consensus``'s reference."""
+    from paintscan_dask.kernels.lambertian_fit import _dot3, _near
+
+    d, n_pixels = intensity.shape
+    keep, unsure = usable.copy(), np.zeros(n_pixels, bool)
+    for p in range(n_pixels):
+        index = [j for j in range(d) if usable[j, p]]
+        floor = 0.3 * sum(intensity[j, p] for j in index) / max(len(index), 1)
+        best_count, best_cost = -1, np.inf
+        for t, trio in enumerate(trios):
+            if not usable[trio, p].all():
+                continue
+            v = intensity[trio, p]
+            m = [_dot3(*inverses[t, i], *v) for i in range(3)]
+            if m[2] <= 0:
+                continue
+            inliers, count, cost = np.zeros(d, bool), 0, 0.0
+            for q, j in enumerate(index):
+                if count + len(index) - q < best_count:
+                    break
+                pred = _dot3(*light[j], *m)
+                e = (intensity[j, p] - pred) / np.maximum(pred, floor)
+                unsure[p] |= _near(abs(e), limit[p], tol)
+                if abs(e) <= limit[p]:
+                    inliers[j], count, cost = True, count + 1, cost + e * e
+            if count > best_count or (count == best_count and cost < best_cost):
+                best_count, best_cost, keep[:, p] = count, cost, inliers
+        keep[:, p] = keep[:, p] if best_count >= 3 else usable[:, p]
+    return keep, unsure
+
+
+def test_trio_consensus_flags_what_a_one_by_one_test_reads():
+    """Residuals near the limit in the part of a fit that a one-at-a-time test would skip flag nothing."""
+    import itertools
+
+    from paintscan_dask.kernels import lambertian_fit
+
+    intensity, light, valid, limit = _fit_inputs(shape=(9, 14), seed=9)
+    trios = np.array(list(itertools.combinations(range(8), 3)))
+    inverses = np.array([np.linalg.inv(light[t]) for t in trios])
+    for tol in (0.0, 0.05, 0.3):
+        keep, unsure = np.empty(valid.shape, bool), np.zeros(valid.shape[1], bool)
+        lambertian_fit._trio_consensus(intensity, valid, limit, light, trios, inverses, tol, keep, unsure)
+        expected_keep, expected_unsure = _sequential_trio_consensus(intensity, valid, limit, light, trios, inverses, tol)
+        np.testing.assert_array_equal(keep, expected_keep)
+        np.testing.assert_array_equal(unsure, expected_unsure)
+        assert tol == 0.0 or 0 < unsure.sum() < unsure.size
+    assert (keep != valid).any()
+
+
+@pytest.mark.parametrize("shape", [(13, 19), (1, 1), (3, 7)])
+def test_compiled_halo_equals_numpy(shape):
+    from paintscan_dask.kernels._selection_compiled import grow_halo, halo_reference
+
+    rng = np.random.default_rng(sum(shape))
+    valid = rng.random((2, 8) + shape) > 0.1
+    bright = rng.random(valid.shape) > 0.97
+    saturated = rng.random((8, 2) + shape) > 0.98
+    rel, limit = rng.normal(0, 1, valid.shape), rng.uniform(0.5, 1.5, shape)
+    for sat in (None, saturated):
+        for rounds in (0, 1, 2, 3):
+            got, expected = valid.copy(), valid.copy()
+            grow_halo(got, bright, sat, rel, limit, rounds)
+            halo_reference(expected, bright, sat, rel, limit, rounds)
+            np.testing.assert_array_equal(got, expected)
+            assert shape == (1, 1) or rounds == 0 or (got != valid).any()
 
 
 @pytest.mark.parametrize("shape", [(23, 31), (1, 9), (7, 1)])

@@ -126,15 +126,16 @@ def relative_residual(intensity, light, valid):
         return np.nan_to_num((intensity - pred) / np.maximum(pred, 0.3 * mean))
 
 
-def consensus_fit_numba(intensity, light, valid, limit, *, min_kept):
+def consensus_fit_numba(intensity, light, valid, limit, *, min_kept, residual=None):
     """``consensus_fit`` compiled, pixel by pixel: same arguments, same results.
 
     The three-observation fits reproduce the NumPy version's arithmetic bit for bit, the BLAS
     products included (``_dot3``): their costs decide between exact fits, which tie but for
     rounding. The least-squares fits sum in another order, so their residuals differ by float64
     rounding; where a decision could turn on that (a residual within ``UNSURE`` of ``limit``, a
-    near tie in the top-up), the pixel is redone by ``consensus_fit`` itself. One lamp of the 2048 px
-    archive's central block (270,400 pixels, 46,592 in doubt): 0.56 -> 0.22 s, the same ``valid``.
+    near tie in the top-up), the pixel is redone by ``consensus_fit`` itself. ``residual`` (D, P),
+    if given, holds the compiled least-squares residuals over ``valid`` (``least_squares_numba``) and
+    is overwritten with the final ones.
     """
     trios = np.array(list(itertools.combinations(range(len(light)), 3)), dtype=np.int64)
     solvable = np.array([abs(np.linalg.det(light[t])) >= 1e-6 for t in trios], dtype=bool)
@@ -143,11 +144,10 @@ def consensus_fit_numba(intensity, light, valid, limit, *, min_kept):
     intensity = np.ascontiguousarray(intensity, np.float64)
     light = np.ascontiguousarray(light, np.float64)
     limit = np.ascontiguousarray(limit, np.float64)
-    original = valid.copy()
-    rel = np.empty(intensity.shape)
+    rel = least_squares_numba(intensity, light, valid) if residual is None else residual
     bright = np.zeros(intensity.shape, bool)
     unsure = np.zeros(intensity.shape[1], bool)
-    doubt = np.nonzero(_doubt_pixels(intensity, light, valid, limit, UNSURE, rel, unsure))[0]
+    doubt = np.nonzero(_doubt_pixels(rel, valid, limit, UNSURE, unsure))[0]
     if doubt.size:
         sub = np.ascontiguousarray(intensity[:, doubt])
         usable = np.ascontiguousarray(valid[:, doubt])
@@ -157,14 +157,23 @@ def consensus_fit_numba(intensity, light, valid, limit, *, min_kept):
         sub_rel = np.empty(sub.shape)
         sub_bright = np.zeros(sub.shape, bool)
         _top_up(sub, light, usable, keep, int(min_kept), UNSURE, sub_rel, sub_bright, sub_unsure)
-        rel[:, doubt], bright[:, doubt], valid[:, doubt] = sub_rel, sub_bright, keep
         unsure[doubt] |= sub_unsure
     redo = np.nonzero(unsure)[0]
+    again = valid[:, redo]
+    if doubt.size:
+        rel[:, doubt], bright[:, doubt], valid[:, doubt] = sub_rel, sub_bright, keep
     if redo.size:
-        again = original[:, redo]
         rel[:, redo], bright[:, redo] = consensus_fit(intensity[:, redo], light, again, limit[redo], min_kept=min_kept)
         valid[:, redo] = again
     return rel, bright
+
+
+def least_squares_numba(intensity, light, valid):
+    """``relative_residual`` compiled: (D, P) float64, equal to float64 rounding."""
+    rel = np.empty(np.shape(intensity))
+    _least_squares(np.ascontiguousarray(intensity, np.float64), np.ascontiguousarray(light, np.float64),
+                   np.ascontiguousarray(valid, dtype=bool), rel)
+    return rel
 
 
 UNSURE = 1e-9
@@ -234,67 +243,123 @@ def _near(a, b, tol):
 @numba.njit(nogil=True, cache=True, error_model="numpy")
 def _trio_consensus(intensity, usable, limit, light, trios, inverses, tol, keep, unsure):
     """``_best_consensus`` on the (D, P) columns into ``keep`` (D, P); flags in ``unsure`` the pixels
-    with a residual within ``tol`` of ``limit``. Fits through unusable or back-facing trios, which
-    cannot win, are skipped, and so is the rest of a fit once its count cannot reach the best."""
+    with a residual within ``tol`` of ``limit``.
+
+    Each pixel's residuals of every trio's fit are computed at once (``_trio_residuals``), then the
+    trios are scanned in order (``_scan_trios``) as if each fit's residuals were tested one by one and
+    its test stopped once its count cannot reach the best: fits through unusable or back-facing trios
+    cannot win and are skipped, and the near-``limit`` flags come from the residuals tested only.
+    Sets of observations are bit masks.
+    """
     d, n_pixels = intensity.shape
-    inliers = np.empty(d, np.bool_)
+    n_trios = trios.shape[0]
+    trio_bits = np.empty(n_trios, np.int64)
+    for t in range(n_trios):
+        trio_bits[t] = (1 << trios[t, 0]) | (1 << trios[t, 1]) | (1 << trios[t, 2])
     index = np.empty(d, np.int64)
+    values = np.empty(d)
+    rows = np.empty((d, 3))
+    m = np.empty((3, n_trios))
+    inlier_bits = np.empty(n_trios, np.int64)
+    near_bits = np.empty(n_trios, np.int64)
+    cost = np.empty(n_trios)
     for p in range(n_pixels):
-        lim = limit[p]
-        total, used = 0.0, 0
+        total, used, usable_bits = 0.0, 0, 0
         for j in range(d):
             total += intensity[j, p] if usable[j, p] else 0.0
             if usable[j, p]:
-                index[used] = j
+                index[used], values[used] = j, intensity[j, p]
+                rows[used, 0], rows[used, 1], rows[used, 2] = light[j, 0], light[j, 1], light[j, 2]
+                usable_bits |= 1 << j
                 used += 1
-        floor = 0.3 * total / max(used, 1)
-        best_count, best_cost = -1, np.inf
-        for t in range(trios.shape[0]):
-            i0, i1, i2 = trios[t, 0], trios[t, 1], trios[t, 2]
-            if not (usable[i0, p] and usable[i1, p] and usable[i2, p]):
-                continue
-            v0, v1, v2 = intensity[i0, p], intensity[i1, p], intensity[i2, p]
-            m2 = _dot3(inverses[t, 2, 0], inverses[t, 2, 1], inverses[t, 2, 2], v0, v1, v2)
-            if m2 <= 0:
-                continue
-            m0 = _dot3(inverses[t, 0, 0], inverses[t, 0, 1], inverses[t, 0, 2], v0, v1, v2)
-            m1 = _dot3(inverses[t, 1, 0], inverses[t, 1, 1], inverses[t, 1, 2], v0, v1, v2)
-            for j in range(d):
-                inliers[j] = False
-            count, cost = 0, 0.0
-            for q in range(used):
-                if count + used - q < best_count:
-                    break
-                j = index[q]
-                pred = _dot3(light[j, 0], light[j, 1], light[j, 2], m0, m1, m2)
-                e = (intensity[j, p] - pred) / np.maximum(pred, floor)
-                unsure[p] |= _near(abs(e), lim, tol)
-                if abs(e) <= lim:
-                    inliers[j] = True
-                    count += 1
-                    cost += e * e
-            if count > best_count or (count == best_count and cost < best_cost):
-                best_count, best_cost = count, cost
-                for j in range(d):
-                    keep[j, p] = inliers[j]
-        if best_count < 3:
-            for j in range(d):
-                keep[j, p] = usable[j, p]
+        for t in range(n_trios):
+            v0, v1, v2 = intensity[trios[t, 0], p], intensity[trios[t, 1], p], intensity[trios[t, 2], p]
+            for i in range(3):
+                m[i, t] = _dot3(inverses[t, i, 0], inverses[t, i, 1], inverses[t, i, 2], v0, v1, v2)
+        _trio_residuals(values, rows, used, m, limit[p], 0.3 * total / max(used, 1), tol, inlier_bits, near_bits,
+                        cost)
+        best, near = _scan_trios(usable_bits, trio_bits, m[2], used, inlier_bits, near_bits, cost)
+        unsure[p] |= near
+        for j in range(d):
+            keep[j, p] = False
+        for q in range(used):
+            keep[index[q], p] = best == 0 or (best >> q) & 1 != 0
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def _doubt_pixels(intensity, light, valid, limit, tol, rel, unsure):
-    """Least-squares residuals ``rel`` (D, P) of every pixel over ``valid``; True where one exceeds ``limit``."""
+def _trio_residuals(values, rows, used, m, lim, floor, tol, inlier_bits, near_bits, cost):
+    """For every fit ``m`` (3, T): bit q of ``inlier_bits`` set where the relative residual of usable
+    observation q is within ``lim``, of ``near_bits`` where it is within ``tol`` of ``lim``; ``cost``,
+    the inliers' sum of squares in q order."""
+    n_trios = m.shape[1]
+    m0, m1, m2 = m[0], m[1], m[2]
+    inlier_bits[:] = 0
+    near_bits[:] = 0
+    cost[:] = 0.0
+    for q in range(used):
+        lx, ly, lz, v = rows[q, 0], rows[q, 1], rows[q, 2], values[q]
+        for t in range(n_trios):
+            pred = _dot3(lx, ly, lz, m0[t], m1[t], m2[t])
+            e = abs((v - pred) / np.maximum(pred, floor))
+            inlier = e <= lim
+            inlier_bits[t] |= np.int64(inlier) << q
+            near_bits[t] |= np.int64(_near(e, lim, tol)) << q
+            cost[t] += e * e if inlier else 0.0
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _scan_trios(usable_bits, trio_bits, m2, used, inlier_bits, near_bits, cost):
+    """The inlier bits (over the usable observations) of the best trio, 0 if it has fewer than 3, and
+    whether a tested residual was near the limit. A fit's residuals are tested in q order until its
+    misses exceed ``used - best count`` (it cannot reach the best count): up to that miss."""
+    best_count, best_cost, best_bits = -1, np.inf, 0
+    near = False
+    everything = (1 << used) - 1
+    for t in range(trio_bits.size):
+        if usable_bits & trio_bits[t] != trio_bits[t] or m2[t] <= 0:
+            continue
+        misses = everything & ~inlier_bits[t]
+        for _ in range(used - best_count):
+            misses &= misses - 1
+        if misses:  # stopped at the lowest remaining miss
+            near |= near_bits[t] & ((misses & -misses) * 2 - 1) != 0
+            continue
+        near |= near_bits[t] != 0
+        count = _popcount(inlier_bits[t])
+        if count > best_count or (count == best_count and cost[t] < best_cost):
+            best_count, best_cost, best_bits = count, cost[t], inlier_bits[t]
+    return (best_bits if best_count >= 3 else 0), near
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _popcount(bits):
+    count = 0
+    while bits:
+        bits &= bits - 1
+        count += 1
+    return count
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _least_squares(intensity, light, valid, rel):
     d, n_pixels = intensity.shape
     r = np.empty(d)
-    doubt = np.zeros(n_pixels, np.bool_)
     for p in range(n_pixels):
         _relative_residual_pixel(intensity, light, valid, p, r)
         for j in range(d):
             rel[j, p] = r[j]
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _doubt_pixels(rel, valid, limit, tol, unsure):
+    """True where a ``valid`` residual ``rel`` (D, P) exceeds ``limit``; flags in ``unsure`` those within ``tol``."""
+    d, n_pixels = rel.shape
+    doubt = np.zeros(n_pixels, np.bool_)
+    for p in range(n_pixels):
+        for j in range(d):
             if valid[j, p]:
-                doubt[p] |= abs(r[j]) > limit[p]
-                unsure[p] |= _near(abs(r[j]), limit[p], tol)
+                doubt[p] |= abs(rel[j, p]) > limit[p]
+                unsure[p] |= _near(abs(rel[j, p]), limit[p], tol)
     return doubt
 
 

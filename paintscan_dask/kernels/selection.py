@@ -45,7 +45,9 @@ import numba
 import numpy as np
 
 from paintscan_dask.errors import PaintscanError
-from paintscan_dask.kernels.lambertian_fit import (backward_fit, consensus_fit_numba, relative_residual,
+from paintscan_dask.kernels._selection_compiled import (grow_halo, lamp_observations, scatter_residuals,
+                                                        sorting_network)
+from paintscan_dask.kernels.lambertian_fit import (UNSURE, backward_fit, consensus_fit_numba, relative_residual,
                                                    trimmed_residuals_numba)
 from paintscan_dask.parameters import check_choice
 
@@ -54,38 +56,6 @@ def usable(aligned, saturated=None):
     """(D, L, ...) bool: covered (no NaN channel) and not saturated."""
     ok = np.all(np.isfinite(aligned), axis=2)
     return ok if saturated is None else ok & ~np.asarray(saturated, bool)
-
-
-def intensity_and_usable(aligned, saturated=None):
-    """``lambertian_select``'s inputs in one compiled pass: the sum of each observation's channels
-    (``np.nansum`` over axis 2, in float64, same order) and ``usable``, both (D, L, P)."""
-    d, n_lamp, n_channel = aligned.shape[:3]
-    values = np.ascontiguousarray(aligned).reshape(d, n_lamp, n_channel, -1)
-    if values.dtype not in (np.float32, np.float64):
-        values = values.astype(np.float32 if values.dtype == np.float16 else np.float64)
-    clipped = (np.zeros((d, n_lamp, 1), bool) if saturated is None
-               else np.ascontiguousarray(saturated, dtype=bool).reshape(d, n_lamp, -1))
-    intensity = np.empty((d, n_lamp, values.shape[-1]))
-    valid = np.empty(intensity.shape, bool)
-    _intensity_and_usable(values, clipped, intensity, valid)
-    return intensity, valid
-
-
-@numba.njit(nogil=True, cache=True, error_model="numpy")
-def _intensity_and_usable(values, clipped, intensity, valid):
-    d, n_lamp, n_channel, n_pixels = values.shape
-    for j in range(d):
-        for k in range(n_lamp):
-            for p in range(n_pixels):
-                total = 0.0
-                ok = not clipped[j, k, min(p, clipped.shape[2] - 1)]
-                for c in range(n_channel):
-                    v = np.float64(values[j, k, c, p])
-                    ok &= np.isfinite(v)
-                    v = 0.0 if np.isnan(v) else v
-                    total = v if c == 0 else total + v
-                intensity[j, k, p] = total
-                valid[j, k, p] = ok
 
 
 def quantile_over_directions(values, valid, q):
@@ -127,29 +97,13 @@ def median_filter_numba(image, size):
 
 @functools.lru_cache
 def median_network(size):
-    """Comparators (K, 2) of Batcher's odd-even merge sort of ``width`` (the power of two >= size**2)
-    values, keeping only those the rank ``size**2 // 2`` output depends on (153 of 191 for size 5),
-    and ``width``. The inputs past size**2 are +inf.
-
-    References
-    ----------
-    Batcher, "Sorting networks and their applications", AFIPS 1968, doi:10.1145/1468075.1468121.
+    """Comparators (K, 2) of ``sorting_network(size**2)`` (Batcher's odd-even merge sort of ``width``, the
+    power of two >= size**2, values), keeping only those the rank ``size**2 // 2`` output depends on
+    (153 of 191 for size 5), and ``width``. The inputs past size**2 are +inf.
     """
-    width = 1
-    while width < size * size:
-        width *= 2
-    pairs, p = [], 1
-    while p < width:
-        k = p
-        while k >= 1:
-            for j in range(k % p, width - k, 2 * k):
-                for i in range(min(k, width - j - k)):
-                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
-                        pairs.append((i + j, i + j + k))
-            k //= 2
-        p *= 2
+    pairs, width = sorting_network(size * size)
     needed, kept = {size * size // 2}, []
-    for a, b in reversed(pairs):
+    for a, b in reversed(pairs.tolist()):
         if a in needed or b in needed:
             kept.append((a, b))
             needed |= {a, b}
@@ -263,35 +217,27 @@ def lambertian_select(aligned, light, saturated=None, *, threshold=8.0, noise=0.
     aligned = np.asarray(aligned)
     d, n_lamp = aligned.shape[:2]
     spatial = aligned.shape[3:]
-    intensity, valid = intensity_and_usable(aligned, saturated)
+    intensity, valid = lamp_observations(aligned, saturated, dark=dark)  # (L, D, P)
     light = np.asarray(light, np.float64)
-    for k in range(n_lamp):
-        level = quantile_over_directions(intensity[:, k], valid[:, k], 0.75)
-        valid[:, k] &= ~(intensity[:, k] < dark * level)
-    scale = np.full(valid.shape[-1], float(noise))
+    scale, residual = np.full(valid.shape[-1], float(noise)), None
     if scatter_px is not None and len(spatial) == 2:
-        scale = local_scatter(intensity, light, valid, spatial, floor=noise, size=scatter_px).reshape(-1)
+        scale, residual = local_scatter(intensity, light, valid, spatial, floor=noise, size=scatter_px)
     bright = np.zeros(valid.shape, bool)
     rel = np.zeros(valid.shape)
     check_choice("fit", fit, FITS)
+    limit = threshold * scale
     for k in range(n_lamp):
         if fit == "consensus":
-            rel[:, k], bright[:, k] = consensus_fit_numba(intensity[:, k], light[:, k], valid[:, k],
-                                                          threshold * scale, min_kept=min_kept)
+            rel[k], bright[k] = consensus_fit_numba(intensity[k], light[:, k], valid[k], limit, min_kept=min_kept,
+                                                    residual=None if residual is None else residual[k])
         else:
-            rel[:, k], bright[:, k] = backward_fit(intensity[:, k], light[:, k], valid[:, k], threshold * scale,
-                                                   min_kept=min_kept, max_drop=max_drop)
-    valid = valid.reshape(d, n_lamp, *spatial)
+            rel[k], bright[k] = backward_fit(intensity[k], light[:, k], valid[k], limit, min_kept=min_kept,
+                                             max_drop=max_drop)
     if halo is not None and len(spatial) == 2:
-        seeds = bright.reshape(valid.shape)
-        if saturated is not None:
-            seeds |= np.asarray(saturated, bool)
-        excess = rel.reshape(valid.shape) > halo * scale.reshape(spatial)
-        for _ in range(halo_px):
-            grown = _dilate(seeds) & excess & valid
-            valid &= ~grown
-            seeds = seeds | grown
-    return valid
+        image = (n_lamp, d, *spatial)
+        grow_halo(valid.reshape(image), bright.reshape(image), saturated, rel.reshape(image),
+                  (halo * scale).reshape(spatial), halo_px)
+    return valid.reshape(n_lamp, d, *spatial).swapaxes(0, 1).copy()
 
 
 FITS = ("consensus", "backward")
@@ -303,27 +249,16 @@ the ``dark`` test missed and a highlight can spoil the same pixel."""
 
 
 def local_scatter(intensity, light, valid, spatial, *, floor, size):
-    """(y, x) robust local scatter of the relative residuals (``lambertian_select``'s ``scatter_px``)."""
-    d, n_lamp = valid.shape[:2]
-    residual = np.zeros(valid.shape)
-    kept = np.zeros(valid.shape, bool)
-    for k in range(n_lamp):
-        residual[:, k], kept[:, k] = trimmed_residuals_numba(intensity[:, k], light[:, k], valid[:, k],
-                                                             trim=SCATTER_TRIM)
-    per_pixel = 1.4826 * median_over_directions(residual.reshape(d * n_lamp, -1), kept.reshape(d * n_lamp, -1))
+    """(P,) robust local scatter of the relative residuals (``lambertian_select``'s ``scatter_px``) of the
+    (L, D, P) observations, and their least-squares relative residuals (L, D, P) over ``valid``."""
+    per_pixel, residual, unsure = scatter_residuals(intensity, light, valid, trim=SCATTER_TRIM, tol=UNSURE)
+    redo = np.nonzero(unsure)[0]
+    if redo.size:  # the pixels trimmed_residuals_numba redoes in NumPy
+        trimmed = [trimmed_residuals_numba(intensity[k][:, redo], light[:, k], valid[k][:, redo], trim=SCATTER_TRIM)
+                   for k in range(len(intensity))]
+        per_pixel[redo] = 1.4826 * median_over_directions(*map(np.concatenate, zip(*trimmed)))
     per_pixel = np.where(np.isfinite(per_pixel), per_pixel, floor).reshape(spatial)  # nothing usable: the floor
-    return np.maximum(median_filter_numba(per_pixel, size), floor)
-
-
-def _dilate(mask):
-    """3 x 3 binary dilation over the last two axes."""
-    padded = np.pad(mask, [(0, 0)] * (mask.ndim - 2) + [(1, 1), (1, 1)])
-    out = np.zeros_like(mask)
-    rows, cols = mask.shape[-2:]
-    for dr in range(3):
-        for dc in range(3):
-            out |= padded[..., dr:dr + rows, dc:dc + cols]
-    return out
+    return np.maximum(median_filter_numba(per_pixel, size), floor).reshape(-1), residual
 
 
 def estimate_noise(aligned, light, saturated=None, *, dark=0.25, iterations=10):
