@@ -386,3 +386,72 @@ def test_compiled_median_filter_is_ndimage(shape):
     for size in (3, 4, 5):  # an even window: ndimage's origin
         np.testing.assert_array_equal(median_filter_numba(image, size),
                                       ndimage.median_filter(image, size=size, mode="nearest"))
+
+
+@pytest.mark.parametrize("shape", [(13, 19), (1, 1), (3, 7), (17, 300)])
+@pytest.mark.parametrize("unsure", [None, 0.05])
+def test_backward_fit_numba_keeps_what_backward_fit_keeps(shape, unsure, monkeypatch):
+    """The same ``valid`` and bright mask as the NumPy fit, residuals to float64 rounding where the fit is
+    over-determined, as ``estimate_noise`` calls it (a limit of 0 and one drop, then 3 sigma and five); ``unsure`` widens the margin of the NumPy redo."""
+    from paintscan_dask.kernels import _selection_compiled as compiled
+    from paintscan_dask.kernels.lambertian_fit import backward_fit
+
+    if unsure is not None:
+        monkeypatch.setattr(compiled, "UNSURE", unsure)
+    aligned, light, saturated = _block(shape)
+    intensity, valid = compiled.lamp_observations(aligned, saturated, dark=0.25)
+    dropped = 0
+    for limit, max_drop in ((0.0, 1), (0.015, 5)):
+        for k in range(2):
+            expected_valid, got_valid = valid[k].copy(), valid[k].copy()
+            limits = np.full(intensity.shape[-1], limit)
+            rel, bright = backward_fit(intensity[k], light[:, k], expected_valid, limits, min_kept=4, max_drop=max_drop)
+            got_rel, got_bright = compiled.backward_fit_numba(intensity[k], light[:, k], got_valid, limits, min_kept=4,
+                                                              max_drop=max_drop)
+            np.testing.assert_array_equal(got_valid, expected_valid)
+            np.testing.assert_array_equal(got_bright, bright)
+            posed = got_valid.sum(axis=0) >= 4  # with 3 or fewer the fit is exact and its residuals rounding
+            np.testing.assert_allclose(got_rel[:, posed], rel[:, posed], rtol=1e-9, atol=1e-12)
+            dropped += int((valid[k] & ~got_valid).sum())
+    assert dropped > 0 or shape == (1, 1)
+
+
+def _numpy_estimate_noise(aligned, light, saturated, *, dark=0.25, iterations=10):
+    """``estimate_noise`` from its definition: ``lambertian_select`` rounds with the NumPy backward fit, the MAD
+    of NumPy's least-squares residuals (``relative_residual``) at pixels keeping >= 5 observations."""
+    from paintscan_dask.kernels.lambertian_fit import relative_residual
+
+    intensity = np.nansum(np.asarray(aligned, np.float64), axis=2)
+
+    def mad(valid):
+        values = []
+        for k in range(valid.shape[1]):
+            kept = valid[:, k].reshape(8, -1)
+            rel = relative_residual(intensity[:, k].reshape(8, -1), light[:, k], kept)
+            values.append(np.abs(rel[kept & (kept.sum(axis=0) >= 5)]))
+        values = np.concatenate(values)
+        return float(1.4826 * np.median(values)) if values.size else 0.05
+
+    select = dict(dark=dark, halo=None, scatter_px=None, fit="backward")
+    sigma = mad(lambertian_select(aligned, light, saturated, threshold=0.0, noise=1.0, max_drop=1, **select))
+    for _ in range(iterations):
+        new = mad(lambertian_select(aligned, light, saturated, threshold=3.0, noise=sigma, **select))
+        if abs(new - sigma) < 0.02 * sigma:
+            return new
+        sigma = new
+    return sigma
+
+
+@pytest.mark.parametrize("seed", [2, 5])
+def test_estimate_noise_is_the_numpy_fits_sigma(seed, monkeypatch):
+    """The compiled backward fit and residuals give the NumPy path's sigma, to float64 rounding."""
+    from paintscan_dask.kernels import _selection_compiled, selection
+    from paintscan_dask.kernels.lambertian_fit import backward_fit
+
+    aligned, light, saturated = _block((40, 50), seed=seed)
+    compiled = estimate_noise(aligned, light, saturated)
+    monkeypatch.setattr(selection, "backward_fit_numba", backward_fit)
+    expected = _numpy_estimate_noise(aligned, light, saturated)
+    assert compiled == pytest.approx(expected, rel=1e-12)
+    assert 0.001 < compiled < 0.05  # the scene's 0.5 % noise, spoiled
+    assert estimate_noise(aligned, light, saturated, dark=0.9) != pytest.approx(compiled, rel=1e-3)

@@ -9,6 +9,8 @@ Arrays are lamp-major, (L, D, P) or (L, D, y, x), so that each lamp's (D, P) sli
   ``selection.median_over_directions`` of the kept ones, plus the least-squares residuals over all
   usable observations (``lambertian_fit.consensus_fit_numba``'s first fit).
 - ``grow_halo``: the highlight halo; ``halo_reference`` (3 x 3 dilations in NumPy) is its reference.
+- ``backward_fit_numba``: ``lambertian_fit.backward_fit`` (``fit="backward"``, which
+  ``selection.estimate_noise`` iterates), which is its reference.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import numpy as np
 from numba.core import types
 from numba.extending import overload
 
-from paintscan_dask.kernels.lambertian_fit import _near
+from paintscan_dask.kernels.lambertian_fit import UNSURE, _near, _relative_residual_pixel, backward_fit
 from paintscan_dask.kernels.resampling import finite_value
 
 UPPER_QUARTILE = 0.75
@@ -348,3 +350,58 @@ def _grow_round(seeds, valid, rel, limit, grown):
                 seeds[y + 1, x + 1] = True
                 any_grown = True
     return any_grown
+
+
+def backward_fit_numba(intensity, light, valid, limit, *, min_kept, max_drop):
+    """``lambertian_fit.backward_fit`` compiled, pixel by pixel: same arguments, same ``valid``.
+
+    The least-squares fits sum in another order than NumPy's, so their residuals differ by float64
+    rounding; a pixel where a decision could turn on that (its worst residual within ``UNSURE`` of
+    ``limit`` or of the runner-up) is redone by ``backward_fit`` itself. The residuals returned
+    agree with ``backward_fit``'s to float64 rounding where a pixel keeps more than three observations
+    (with three or fewer the fit is exact and its residuals are rounding).
+    """
+    intensity = np.ascontiguousarray(intensity, np.float64)
+    light = np.ascontiguousarray(light, np.float64)
+    limit = np.ascontiguousarray(limit, np.float64)
+    before = valid.copy()
+    rel = np.empty(intensity.shape)
+    bright = np.zeros(intensity.shape, bool)
+    unsure = np.zeros(intensity.shape[1], bool)
+    _backward_fit(intensity, light, valid, limit, int(min_kept), int(max_drop), UNSURE, rel, bright, unsure)
+    redo = np.nonzero(unsure)[0]
+    if redo.size:
+        again = before[:, redo]
+        rel[:, redo], bright[:, redo] = backward_fit(intensity[:, redo], light, again, limit[redo],
+                                                     min_kept=min_kept, max_drop=max_drop)
+        valid[:, redo] = again
+    return rel, bright
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _backward_fit(intensity, light, valid, limit, min_kept, max_drop, tol, rel, bright, unsure):
+    d, n_pixels = intensity.shape
+    r = np.empty(d)
+    for p in range(n_pixels):
+        _relative_residual_pixel(intensity, light, valid, p, r)
+        for _ in range(max_drop):
+            worst, score, runner_up, count = 0, -np.inf, -np.inf, 0
+            for j in range(d):
+                if valid[j, p]:
+                    count += 1
+                    value = abs(r[j])
+                    if value > score:
+                        worst, score, runner_up = j, value, score
+                    elif value > runner_up:
+                        runner_up = value
+            if count == 0:
+                break
+            if _near(score, limit[p], tol) or (count > 1 and _near(score, runner_up, tol)):
+                unsure[p] = True
+            if not (score > limit[p] and count > min_kept):
+                break
+            bright[worst, p] = r[worst] > 0
+            valid[worst, p] = False
+            _relative_residual_pixel(intensity, light, valid, p, r)
+        for j in range(d):
+            rel[j, p] = r[j]

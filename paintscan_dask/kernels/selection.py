@@ -45,10 +45,9 @@ import numba
 import numpy as np
 
 from paintscan_dask.errors import PaintscanError
-from paintscan_dask.kernels._selection_compiled import (grow_halo, lamp_observations, scatter_residuals,
-                                                        sorting_network)
-from paintscan_dask.kernels.lambertian_fit import (UNSURE, backward_fit, consensus_fit_numba, relative_residual,
-                                                   trimmed_residuals_numba)
+from paintscan_dask.kernels._selection_compiled import (backward_fit_numba, grow_halo, lamp_observations,
+                                                        scatter_residuals, sorting_network)
+from paintscan_dask.kernels.lambertian_fit import UNSURE, consensus_fit_numba, trimmed_residuals_numba
 from paintscan_dask.parameters import check_choice
 
 
@@ -231,8 +230,8 @@ def lambertian_select(aligned, light, saturated=None, *, threshold=8.0, noise=0.
             rel[k], bright[k] = consensus_fit_numba(intensity[k], light[:, k], valid[k], limit, min_kept=min_kept,
                                                     residual=None if residual is None else residual[k])
         else:
-            rel[k], bright[k] = backward_fit(intensity[k], light[:, k], valid[k], limit, min_kept=min_kept,
-                                             max_drop=max_drop)
+            rel[k], bright[k] = backward_fit_numba(intensity[k], light[:, k], valid[k], limit, min_kept=min_kept,
+                                                   max_drop=max_drop)
     if halo is not None and len(spatial) == 2:
         image = (n_lamp, d, *spatial)
         grow_halo(valid.reshape(image), bright.reshape(image), saturated, rel.reshape(image),
@@ -268,32 +267,36 @@ def estimate_noise(aligned, light, saturated=None, *, dark=0.25, iterations=10):
     pixel aside (a trimmed start, so that one highlight per pixel cannot inflate the scale);
     then a 3-sigma rejection is iterated to convergence. The sigma is the MAD of the kept
     relative residuals at pixels whose fit keeps at least 5 observations (over-determined by 2).
+    Each round is ``lambertian_select(..., fit="backward", scatter_px=None, halo=None)`` with
+    ``threshold * noise`` = 0 (one drop), then 3 sigma (``max_drop`` drops), on observations
+    summed and dark-tested once.
     """
-    valid = lambertian_select(aligned, light, saturated, threshold=0.0, noise=1.0, dark=dark, halo=None,
-                              max_drop=1, scatter_px=None, fit="backward")
-    sigma = _residual_mad(aligned, light, valid)
+    intensity, usable = lamp_observations(aligned, saturated, dark=dark)  # (L, D, P)
+    light = np.asarray(light, np.float64)
+    defaults = inspect.signature(lambertian_select).parameters
+    min_kept, max_drop = defaults["min_kept"].default, defaults["max_drop"].default
+
+    def mad_after_fit(limit, drops):
+        valid, rel = usable.copy(), np.empty(usable.shape)
+        for k in range(len(valid)):
+            rel[k], _ = backward_fit_numba(intensity[k], light[:, k], valid[k], np.full(valid.shape[-1], limit),
+                                           min_kept=min_kept, max_drop=drops)
+        return _residual_mad(rel, valid)
+
+    sigma = mad_after_fit(0.0, 1)
     for _ in range(iterations):
-        valid = lambertian_select(aligned, light, saturated, threshold=3.0, noise=sigma, dark=dark, halo=None,
-                                  scatter_px=None, fit="backward")
-        new = _residual_mad(aligned, light, valid)
+        new = mad_after_fit(3.0 * sigma, max_drop)
         if abs(new - sigma) < 0.02 * sigma:
             return new
         sigma = new
     return sigma
 
 
-def _residual_mad(aligned, light, valid):
-    """1.4826 median |relative residual| of the kept observations at pixels keeping >= 5 (0.05 if none)."""
-    d, n_lamp = valid.shape[:2]
-    intensity = np.nansum(np.asarray(aligned, np.float64), axis=2).reshape(d, n_lamp, -1)
-    valid = valid.reshape(d, n_lamp, -1)
-    rel = []
-    for k in range(n_lamp):
-        over = valid[:, k].sum(axis=0) >= 5
-        r = relative_residual(intensity[:, k], np.asarray(light, float)[:, k], valid[:, k])
-        rel.append(r[:, over][valid[:, k][:, over]])
-    rel = np.concatenate(rel)
-    return float(1.4826 * np.median(np.abs(rel))) if rel.size else 0.05
+def _residual_mad(rel, valid):
+    """1.4826 median |rel| of the kept observations at pixels keeping >= 5 (0.05 if none); (L, D, P) arrays."""
+    kept = valid & (valid.sum(axis=1, keepdims=True) >= 5)
+    values = np.abs(rel[kept])
+    return float(1.4826 * np.median(values)) if values.size else 0.05
 
 
 METHODS = {"ratio": ratio_select, "lambertian": lambertian_select}
