@@ -258,6 +258,18 @@ def _fit_chunk(intensity, light, mask, scratch, r):
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
+def apply_network(window, pairs, cols):
+    """Sort each of the first ``cols`` columns of ``window`` (rows: the values) by the comparators ``pairs``
+    (``sorting_network``), one comparator at a time over the columns, branch-free."""
+    for q in range(pairs.shape[0]):
+        low, high = window[pairs[q, 0]], window[pairs[q, 1]]
+        for c in range(cols):
+            x, y = low[c], high[c]
+            low[c] = min(x, y)
+            high[c] = max(x, y)
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _median_of_rows(values, pairs, width, out):
     """``out[p]`` = 1.4826 times the median of the finite ``values[:, p]`` (the mean of the middle two
     for an even count; NaN if none), the +inf ones left out: sorted ``CHUNK`` pixels at a time."""
@@ -268,12 +280,7 @@ def _median_of_rows(values, pairs, width, out):
         for i in range(width):
             for c in range(cols):
                 window[i, c] = values[i, start + c] if i < n else np.inf
-        for q in range(pairs.shape[0]):
-            low, high = window[pairs[q, 0]], window[pairs[q, 1]]
-            for c in range(cols):
-                x, y = low[c], high[c]
-                low[c] = min(x, y)
-                high[c] = max(x, y)
+        apply_network(window, pairs, cols)
         for c in range(cols):
             count = 0
             for i in range(n):

@@ -45,8 +45,8 @@ import numba
 import numpy as np
 
 from paintscan_dask.errors import PaintscanError
-from paintscan_dask.kernels._selection_compiled import (backward_fit_numba, grow_halo, lamp_observations,
-                                                        scatter_residuals, sorting_network)
+from paintscan_dask.kernels._selection_compiled import (apply_network, backward_fit_numba, grow_halo,
+                                                        lamp_observations, scatter_residuals, sorting_network)
 from paintscan_dask.kernels.lambertian_fit import UNSURE, consensus_fit_numba, trimmed_residuals_numba
 from paintscan_dask.parameters import check_choice
 
@@ -123,12 +123,7 @@ def _median_filter(image, size, pairs, width, out):
                     window[n, c] = source[min(max(c - half + b, 0), cols - 1)]
                 n += 1
         window[n:] = np.inf
-        for q in range(pairs.shape[0]):
-            low, high = window[pairs[q, 0]], window[pairs[q, 1]]
-            for c in range(cols):
-                x, y = low[c], high[c]
-                low[c] = min(x, y)
-                high[c] = max(x, y)
+        apply_network(window, pairs, cols)
         out[r] = window[size * size // 2]
 
 
